@@ -1,0 +1,1 @@
+"""`apugw` subcommands of the gateway (entry points in pyproject.toml)."""

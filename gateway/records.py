@@ -1,0 +1,44 @@
+"""The data that flows between the pipeline's stages (plain values, no I/O)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.contract import INPUT_NAMES, MEASURED_NAMES
+
+
+@dataclass(slots=True)
+class MeasurementVector:
+    """One estimator step's worth of measurements, assembled from frames of several rates.
+
+    t        time in s of the frame that completed the vector (the frame's own timestamp:
+             bus time live, recorded time in a replay), never the arrival order
+    y        (5,) MEASURED_NAMES order, engineering units; NaN where not valid
+    valid    (5,) bool: fresh (younger than its message's staleness limit), in the DBC range,
+             not the "not available" raw value, and from a frame that passed its E2E check
+    u        (8,) INPUT_NAMES order (mode as its raw index); NaN where unknown
+    u_valid  (8,) bool, as `valid` for u
+    aux      other decoded channels (oil_temp)
+    """
+
+    t: float
+    y: np.ndarray
+    valid: np.ndarray
+    u: np.ndarray
+    u_valid: np.ndarray
+    aux: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        d = {"t": self.t}
+        for i, n in enumerate(MEASURED_NAMES):
+            d[n] = float(self.y[i]) if self.valid[i] else None
+        for i, n in enumerate(INPUT_NAMES):
+            d[n] = float(self.u[i]) if self.u_valid[i] else None
+        d.update(self.aux)
+        return d
+
+    @staticmethod
+    def empty(t: float) -> "MeasurementVector":
+        return MeasurementVector(t, np.full(5, np.nan), np.zeros(5, bool), np.full(8, np.nan), np.zeros(8, bool))

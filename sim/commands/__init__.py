@@ -1,0 +1,1 @@
+"""`apugw` subcommands that need the bench ECU: demo, sim, play, evaluate."""
