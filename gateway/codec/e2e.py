@@ -63,3 +63,38 @@ def counter_gap(previous: int, current: int) -> int:
     if d == 15:
         return -2
     return d - 1
+
+
+class CounterMonitor:
+    """Rolling counter history per message: tells lost, repeated and out-of-order frames apart.
+
+    `check(name, counter)` returns None when in sequence (or the first frame), else
+    one of "counter_lost", "counter_repeat", "counter_order", and tracks how many
+    consecutive repeats a message has shown (a stuck counter means a frozen ECU).
+    """
+
+    def __init__(self) -> None:
+        self.last: dict[str, int] = {}
+        self.lost: dict[str, int] = {}
+        self.repeats: dict[str, int] = {}
+
+    def check(self, name: str, counter: int) -> str | None:
+        prev = self.last.get(name)
+        self.last[name] = counter
+        if prev is None:
+            return None
+        gap = counter_gap(prev, counter)
+        if gap == 0:
+            self.repeats[name] = 0
+            return None
+        if gap == -1:
+            self.repeats[name] = self.repeats.get(name, 0) + 1
+            return "counter_repeat"
+        self.repeats[name] = 0
+        if gap == -2:
+            return "counter_order"
+        self.lost[name] = self.lost.get(name, 0) + gap
+        return "counter_lost"
+
+    def stuck(self, name: str, limit: int) -> bool:
+        return self.repeats.get(name, 0) >= limit

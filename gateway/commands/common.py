@@ -1,0 +1,38 @@
+"""What several commands share: DBC/config options, opening the log, building the pipeline."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from gateway.config import load_config, strip_ranges
+from gateway.contract import default_dbc_path, load_database
+from gateway.errors import UsageError
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dbc", help="DBC file (default: the shipped dbc/apu.dbc)")
+    parser.add_argument("--config", help="TOML configuration overriding the defaults (see gateway/data/*.toml)")
+
+
+def load_inputs(args):
+    """(db, dbc_path, config): checked before anything touches a bus or a file."""
+    dbc_path = Path(args.dbc) if getattr(args, "dbc", None) else default_dbc_path()
+    db = load_database(dbc_path)
+    cfg = load_config(getattr(args, "config", None))
+    return db, dbc_path, cfg
+
+
+def default_log_path(prefix: str) -> Path:
+    return Path("logs") / f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+
+
+def open_log(path, dbc_path, cfg, metadata: dict):
+    from gateway.recording import McapLog
+    if path is None:
+        return None
+    p = Path(path)
+    if p.suffix != ".mcap":
+        raise UsageError(f"--log {p}: the log is an MCAP file; give a path ending in .mcap")
+    return McapLog(p, dbc_path=dbc_path, metadata=metadata, config=strip_ranges(cfg))

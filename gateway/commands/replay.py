@@ -1,0 +1,79 @@
+"""`apugw replay`: a recorded file through the same pipeline, as fast as the CPU allows."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from gateway.commands.common import add_common_arguments, load_inputs, open_log
+from gateway.errors import UsageError
+from gateway.pipeline import Pipeline
+from gateway.runtime.replay import replay_file
+from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+
+
+class ReplayCommand:
+    help = "run a recorded .mcap/.log/.asc/.blf/.trc/.csv through the gateway and print the diagnosis timeline"
+    description = """\
+Replay a recorded file through the same pipeline that runs live (decode, E2E checks,
+EKF, classifier, fault codes), as fast as the CPU allows (--realtime for recorded speed).
+Prints the diagnosis timeline: fault codes raised and cleared, with times, SPN and FMI.
+
+examples:
+  apugw replay logs/demo-20261213-140000.mcap --log logs/replayed.mcap
+  apugw replay bench.log            # candump -L format
+"""
+
+    def add_arguments(self, parser):
+        parser.add_argument("file", help="recorded file: .mcap .log .asc .blf .trc .csv")
+        add_common_arguments(parser)
+        parser.add_argument("--log", help="write the replay's own MCAP log here")
+        parser.add_argument("--realtime", action="store_true", help="pace the frames at their recorded timing")
+        parser.add_argument("--include-tx", action="store_true",
+                            help="also feed frames the recording marks as transmitted (normally skipped)")
+        parser.add_argument("--json", action="store_true", help="print the timeline as JSON lines")
+        parser.add_argument("--unit", help="APU serial number (recorded in the log metadata)")
+
+    def run(self, args) -> int:
+        db, dbc_path, cfg = load_inputs(args)
+        src = Path(args.file)
+        if not src.is_file():
+            raise UsageError(f"{src}: no such file")
+        if args.log and Path(args.log).resolve() == src.resolve():
+            raise UsageError(f"--log {args.log}: would overwrite the file being replayed")
+        log = open_log(args.log, dbc_path, cfg, {"mode": "replay", "source": str(src), "unit": args.unit or ""})
+        timeline = TimelineSink()
+        pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline), ts_source="recorded")
+        try:
+            res = replay_file(src, pipeline, realtime=args.realtime, include_tx=args.include_tx)
+        except UsageError:
+            if log is not None:
+                log.close()
+                print(f"apugw replay: the output log {args.log} holds only what was processed before the error",
+                      file=sys.stderr)
+            raise
+        finally:
+            if log is not None:
+                log.close()
+        for p in res.problems:
+            print(f"apugw replay: {p}", file=sys.stderr)
+        t0 = res.first_t or 0.0
+        if args.json:
+            import json
+            for h in timeline.health:
+                print(json.dumps(dict(h, t_rel=h["t"] - t0)))
+        else:
+            for line in timeline.lines(t0):
+                print(line)
+        st = pipeline.stats
+        rate = res.frames / res.wall_s if res.wall_s > 0 else 0.0
+        print(f"apugw replay: {res.frames:,} frames in {res.wall_s:.2f} s ({rate:,.0f} frames/s), "
+              f"{st.vectors:,} measurement vectors, {st.error_total()} frame errors "
+              f"({', '.join(f'{k} {v}' for k, v in sorted(st.errors.items())) or 'none'}), "
+              f"{len(res.problems)} unreadable lines; final health {pipeline.health_state}", file=sys.stderr)
+        if log is not None and log.error:
+            print(f"apugw replay: the output log is incomplete: {log.error}", file=sys.stderr)
+            return 1
+        if res.frames == 0:
+            raise UsageError(f"{src}: no frames could be read")
+        return 0

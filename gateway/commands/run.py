@@ -1,0 +1,86 @@
+"""`apugw run`: the live gateway on any python-can interface, until stopped."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from gateway.bus import add_bus_arguments, bus_kwargs, open_bus
+from gateway.commands.common import add_common_arguments, default_log_path, load_inputs, open_log
+from gateway.pipeline import Pipeline
+from gateway.runtime.live import StopFlag, run_live, tune_socketcan
+from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+
+
+class RunCommand:
+    help = "run the live gateway on a CAN bus (vcan, real hardware, virtual) until stopped"
+    description = """\
+Run the gateway live: receive the APU ECU's frames, decode, estimate, diagnose, transmit
+GW_HealthStatus / GW_FaultProbabilities / GW_Estimates / GW_Heartbeat and J1939 DM1 fault
+codes, and record everything to MCAP. Stop with Ctrl-C or SIGTERM (the log is closed properly).
+
+examples:
+  apugw run -i socketcan -c vcan0
+  apugw run -i pcan -c PCAN_USBBUS1 -b 500000 --log logs/bench.mcap
+  apugw run -i socketcan -c can0 --listen-only
+"""
+
+    def add_arguments(self, parser):
+        add_bus_arguments(parser)
+        add_common_arguments(parser)
+        parser.add_argument("--log", help="MCAP log path (default logs/run-<time>.mcap)")
+        parser.add_argument("--no-log", action="store_true", help="do not record")
+        parser.add_argument("--listen-only", action="store_true", help="transmit nothing (diagnose and log only)")
+        parser.add_argument("--duration", type=float, help="stop after this many seconds")
+        parser.add_argument("--unit", help="APU serial number (recorded in the log metadata)")
+        parser.add_argument("-q", "--quiet", action="store_true", help="no timeline on stdout")
+
+    def run(self, args) -> int:
+        db, dbc_path, cfg = load_inputs(args)
+        kw = bus_kwargs(args)
+        bus = open_bus(**kw)  # opened once up front so a bad interface fails before the log exists
+        log_path = None if args.no_log else (args.log or default_log_path("run"))
+        log = open_log(log_path, dbc_path, cfg, {"mode": "live", "bus": repr(kw), "unit": args.unit or "",
+                                                 "listen_only": str(args.listen_only)})
+        timeline = TimelineSink()
+        sink = TeeSink(log if log is not None else NullSink(), timeline)
+        pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus")
+        info = tune_socketcan(bus)
+        first = [bus]
+
+        def factory():
+            if first:
+                return first.pop()
+            b = open_bus(**kw)
+            tune_socketcan(b)
+            return b
+
+        stop = StopFlag()
+        stop.install()
+        printed = 0
+
+        def idle():
+            nonlocal printed
+            if args.quiet:
+                return
+            lines = timeline.lines(0.0)
+            for line in lines[printed:]:
+                print(line, flush=True)
+            printed = len(lines)
+
+        print(f"apugw run: {kw or 'python-can config'}; log {log_path or 'off'}"
+              f"{'; listen-only' if args.listen_only else ''}{'; rcvbuf %s' % info['rcvbuf'] if 'rcvbuf' in info else ''}",
+              file=sys.stderr)
+        try:
+            res = run_live(factory, pipeline, stop, clock=time.time, on_idle=idle, duration_s=args.duration)
+        finally:
+            if log is not None:
+                log.close()
+        idle()
+        st = pipeline.stats
+        print(f"apugw run: {st.frames_rx} frames received, {st.frames_tx} sent, {st.error_total()} frame errors, "
+              f"{st.clashes} id clashes, {res.reconnects} reconnects; health {pipeline.health_state}", file=sys.stderr)
+        if log is not None and log.error:
+            print(f"apugw run: the log could not be written completely: {log.error}", file=sys.stderr)
+            return 1
+        return 0

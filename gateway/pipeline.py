@@ -1,0 +1,383 @@
+"""The one pipeline: frames in, diagnosis, frames out, everything to the log.
+
+    bus --rx--> log raw --> decode --> E2E checks --> assemble --> EKF + classifier --> encode --tx--> bus
+                                                                                  \\--> log every stage
+
+The same object runs live (gateway.runtime.live), over a recorded file
+(gateway.runtime.replay), in the demo and in the evaluation: there is no second,
+simplified path. It does no I/O of its own: frames come in through `on_frame`,
+time passes through `tick` (live only, so a silent ECU is noticed), frames to
+send come back as a list, and records go to the `sink` it was given (an
+McapLog, or a CollectingSink in tests and the evaluation). The clock is frame
+time: every decision is a function of the frames and their timestamps, which is
+why a replay of a log makes the decisions the live run made.
+
+Nothing is lost: a frame is handed to the sink before anything can fail on it;
+a frame that cannot be used (unknown id, wrong DLC, failed CRC, remote, error,
+FD where classic is expected, from another node on the gateway's own ids) is
+counted by kind in /gateway/stats and kept in /can/frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from gateway.assembly import Assembler
+from gateway.codec.decode import FastDecoder
+from gateway.codec.e2e import CounterMonitor
+from gateway.codec.encode import GatewayEncoder
+from gateway.contract import ECU_MESSAGES, HYPOTHESES, INPUT_NAMES, MEASURED_NAMES, MODES
+from gateway.diagnosis import Diagnoser
+from gateway.faults import FaultCatalogue
+from gateway.faults import dm1 as dm1_codec
+from gateway.recording import schemas
+
+
+EVENTS_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "apugw.GatewayEvent",
+    "description": "Gateway events that are not diagnoses: ECU comm lost/back, id clashes, bus gaps, log errors.",
+    "type": "object",
+    "properties": {"t": {"type": "number", "description": "s"},
+                   "kind": {"type": "string"},
+                   "text": {"type": "string"}},
+    "required": ["t", "kind", "text"],
+}
+
+
+class CollectingSink:
+    """A sink that keeps what it is given in memory (tests, evaluation)."""
+
+    def __init__(self, keep_frames: bool = True, topics: set[str] | None = None):
+        self.frames: list[tuple[can.Message, str]] = []
+        self.records: dict[str, list[dict]] = {}
+        self.schemas: dict[str, dict] = {}
+        self.keep_frames = keep_frames
+        self.topics = topics
+        self.frame_count = 0
+
+    def frame(self, msg: can.Message, direction: str = "rx", ts_source: str = "bus") -> None:
+        self.frame_count += 1
+        if self.keep_frames:
+            self.frames.append((msg, direction))
+
+    def add_channel(self, topic: str, schema: dict) -> None:
+        self.schemas[topic] = schema
+
+    def json(self, topic: str, t: float, obj: dict) -> None:
+        if self.topics is None or topic in self.topics:
+            self.records.setdefault(topic, []).append(obj)
+
+
+@dataclass
+class Stats:
+    frames_rx: int = 0
+    frames_tx: int = 0
+    tx_errors: int = 0
+    unknown_ids: int = 0
+    clashes: int = 0
+    dropped: int = 0          # frames the bus/kernel reports lost before we saw them
+    log_errors: int = 0
+    vectors: int = 0
+    errors: Counter = field(default_factory=Counter)
+    per_message: Counter = field(default_factory=Counter)
+
+    def error_total(self) -> int:
+        return sum(self.errors.values())
+
+
+def _num(v) -> float | None:
+    if v is None:
+        return None
+    f = float(v)
+    return None if math.isnan(f) or math.isinf(f) else f
+
+
+class Pipeline:
+    def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus"):
+        self.db = db
+        self.config = config
+        self.sink = sink
+        self.listen_only = listen_only
+        self.ts_source = ts_source
+        a, c, tx, lg = config["assembly"], config["comm"], config["transmit"], config["log"]
+        self.decoder = FastDecoder(db)
+        self.counters = CounterMonitor()
+        self.assembler = Assembler(db, a["step_s"], a["stale_factor"], a["max_gap_s"])
+        self.diagnoser = Diagnoser(config)
+        self.catalogue = FaultCatalogue.default()
+        self.encoder = GatewayEncoder(db)
+        self.own_ids = self.encoder.own_ids
+        self.ecu_names = set(ECU_MESSAGES)
+        self.ecu_ids = {(db.get_message_by_name(n).frame_id, False) for n in ECU_MESSAGES}
+        self.silence_timeout = c["silence_timeout_s"]
+        self.stuck_limit = int(c["stuck_counter_frames"])
+        self.periods = {"health": tx["health_period_s"], "probs": tx["probabilities_period_s"],
+                        "est": tx["estimates_period_s"], "heartbeat": tx["heartbeat_period_s"],
+                        "dm1": tx["dm1_period_s"], "stats": lg["stats_period_s"]}
+        self.estimator_every_n = int(lg["estimator_every_n"])
+        self.next_due = {k: None for k in self.periods}
+        self.stats = Stats()
+        self.last_good: dict[str, float] = {}
+        self.comm_ok = False          # no ECU seen yet
+        self.started_t: float | None = None
+        self.now = -math.inf
+        self.last_step = None          # latest DiagnosisStep
+        self.health_state = "COMM_FAULT"
+        self.dm1_codes: tuple = ()
+        self.log_state = "OK"
+        self._stats_prev_t = None
+        self._stats_prev_counts: Counter = Counter()
+        self._register_channels()
+
+    # -- setup --------------------------------------------------------------------------------
+    def _register_channels(self) -> None:
+        s = self.sink
+        s.add_channel("/apu/measurement", schemas.measurement(self.db))
+        s.add_channel("/apu/estimate", schemas.estimate(list(self.diagnoser.state_names)))
+        s.add_channel("/apu/innovation", schemas.innovation(list(MEASURED_NAMES)))
+        s.add_channel("/apu/posterior", schemas.posterior(list(HYPOTHESES)))
+        s.add_channel("/apu/health", schemas.health())
+        s.add_channel("/gateway/stats", schemas.stats())
+        s.add_channel("/gateway/events", EVENTS_SCHEMA)
+
+    # -- the shell calls these ----------------------------------------------------------------
+    def on_frame(self, msg: can.Message) -> list[can.Message]:
+        """One received frame. Returns the frames to transmit (empty when listen-only)."""
+        self.sink.frame(msg, "rx", self.ts_source)   # first: nothing that follows can lose it
+        st = self.stats
+        st.frames_rx += 1
+        t = msg.timestamp
+        if self.started_t is None:
+            self.started_t = t
+        if t < self.now - 1e-3:
+            st.errors["timestamp_backwards"] += 1
+        elif t > self.now:
+            self.now = t
+        if msg.is_error_frame:
+            st.errors["error_frame"] += 1
+            return self._schedule(self.now)
+        if msg.is_remote_frame:
+            st.errors["remote_frame"] += 1
+            return self._schedule(self.now)
+        key = (msg.arbitration_id, msg.is_extended_id)
+        if key in self.own_ids:
+            st.clashes += 1
+            self.event(t, "id_clash", f"frame 0x{msg.arbitration_id:X} on one of the gateway's own ids "
+                                       "from another node (spoofing or id clash); ignored")
+            return self._schedule(self.now)
+        frame = self.decoder.decode(msg.arbitration_id, msg.is_extended_id, msg.data, t)
+        if frame is None:
+            st.unknown_ids += 1
+            st.errors["unknown_id"] += 1
+            return self._schedule(self.now)
+        st.per_message[frame.name] += 1
+        if msg.is_fd and frame.name in self.ecu_names:
+            st.errors["fd_unexpected"] += 1
+            return self._schedule(self.now)
+        if frame.problem is not None:
+            st.errors[frame.problem] += 1
+            return self._schedule(self.now)
+        if frame.counter is not None:
+            kind = self.counters.check(frame.name, frame.counter)
+            if kind is not None:
+                st.errors[kind] += 1
+                if kind == "counter_repeat":
+                    # a repeated frame carries no new sample; a stuck counter is a frozen ECU
+                    return self._schedule(self.now)
+        for kind in frame.invalid.values():
+            st.errors[kind] += 1
+        if frame.name in self.ecu_names:
+            self.last_good[frame.name] = t
+        out = []
+        vector = self.assembler.add(frame)
+        if vector is not None:
+            out.extend(self._step(vector))
+        out.extend(self._schedule(self.now))
+        return out
+
+    def tick(self, now: float) -> list[can.Message]:
+        """Time passes with no frame (live): notices a silent ECU and keeps the periodic frames going."""
+        if now > self.now:
+            self.now = now
+        if self.started_t is None:
+            self.started_t = now
+        return self._schedule(self.now)
+
+    # -- stages ---------------------------------------------------------------------------------
+    def _update_comm(self, t: float) -> None:
+        ok = all(t - self.last_good.get(n, -math.inf) <= self.silence_timeout for n in self.ecu_names) and \
+            not any(self.counters.stuck(n, self.stuck_limit) for n in self.ecu_names)
+        if ok != self.comm_ok:
+            self.comm_ok = ok
+            self.diagnoser.set_comm_ok(ok, t)
+            self.event(t, "comm_ok" if ok else "comm_fault",
+                        "ECU traffic complete and fresh" if ok else self._comm_reason(t))
+
+    def _comm_reason(self, t: float) -> str:
+        silent = [n for n in sorted(self.ecu_names) if t - self.last_good.get(n, -math.inf) > self.silence_timeout]
+        stuck = [n for n in sorted(self.ecu_names) if self.counters.stuck(n, self.stuck_limit)]
+        parts = []
+        if silent:
+            parts.append("no good frame for > %.2f s: %s" % (self.silence_timeout, ", ".join(silent)))
+        if stuck:
+            parts.append("rolling counter stuck: " + ", ".join(stuck))
+        return "; ".join(parts) or "ECU traffic incomplete"
+
+    def event(self, t: float, kind: str, text: str) -> None:
+        self.sink.json("/gateway/events", t, {"t": t, "kind": kind, "text": text})
+
+    def _step(self, m) -> list[can.Message]:
+        st = self.stats
+        st.vectors += 1
+        self._update_comm(m.t)
+        self.sink.json("/apu/measurement", m.t, self._measurement_record(m))
+        step = self.diagnoser.step(m)
+        self.last_step = step
+        if st.vectors % self.estimator_every_n == 0:
+            self._log_estimator(step)
+        out: list[can.Message] = []
+        changed = step.health_state != self.health_state
+        self.health_state = step.health_state
+        for ev in step.events:
+            self.sink.json("/apu/health", step.t, self._health_record(step, ev))
+        if changed and not step.events:
+            self.sink.json("/apu/health", step.t, self._health_record(step, None))
+        if changed:
+            out.extend(self._send_health(step.t))
+        codes = tuple(step.alarms)
+        if codes != self.dm1_codes:
+            self.dm1_codes = codes
+            out.extend(self._send_dm1(step.t))
+        return out
+
+    def _measurement_record(self, m) -> dict:
+        d = {"t": m.t}
+        for i, n in enumerate(MEASURED_NAMES):
+            d[n] = float(m.y[i]) if m.valid[i] else None
+        for i, n in enumerate(INPUT_NAMES):
+            d[n] = float(m.u[i]) if m.u_valid[i] else None
+        d["mode_name"] = MODES[int(m.u[0])] if m.u_valid[0] and 0 <= int(m.u[0]) < len(MODES) else None
+        d.update(m.aux)
+        return d
+
+    def _log_estimator(self, step) -> None:
+        t = step.t
+        names = step.state_names
+        self.sink.json("/apu/estimate", t, {
+            "t": t,
+            "state": {n: _num(step.state[i]) for i, n in enumerate(names)},
+            "std": {n: _num(step.std[i]) for i, n in enumerate(names)},
+        })
+        self.sink.json("/apu/innovation", t, {
+            "t": t,
+            "innovation": {n: _num(step.innovation[i]) for i, n in enumerate(MEASURED_NAMES)},
+            "normalized": {n: _num(step.normalized[i]) for i, n in enumerate(MEASURED_NAMES)},
+            "nis": _num(step.nis), "dof": int(step.dof),
+            "gated": [n for i, n in enumerate(MEASURED_NAMES) if step.gated[i]],
+        })
+        self.sink.json("/apu/posterior", t, {
+            "t": t,
+            "posterior": {h: float(step.posterior[i]) for i, h in enumerate(HYPOTHESES)},
+            "map": step.map_hypothesis, "map_probability": float(step.map_probability),
+        })
+
+    def _health_record(self, step, ev) -> dict:
+        rec = {"t": step.t, "health_state": step.health_state, "decision": step.decision,
+               "alarms": list(step.alarms), "event": None}
+        if ev is not None:
+            rec["event"] = {"kind": ev.kind, "fault": ev.fault, "spn": int(ev.spn), "fmi": int(ev.fmi),
+                            "occurrence_count": int(ev.occurrence_count)}
+        return rec
+
+    # -- transmission -------------------------------------------------------------------------
+    def _due(self, key: str, t: float) -> bool:
+        nd = self.next_due[key]
+        if nd is None or t >= nd:
+            period = self.periods[key]
+            self.next_due[key] = (t + period) if nd is None or t - nd > period else nd + period
+            return True
+        return False
+
+    def _emit(self, frames: list[can.Message]) -> list[can.Message]:
+        if self.listen_only:
+            return []
+        for f in frames:
+            self.sink.frame(f, "tx", "host")
+        self.stats.frames_tx += len(frames)
+        return frames
+
+    def _send_health(self, t: float) -> list[can.Message]:
+        step = self.last_step
+        self.next_due["health"] = t + self.periods["health"]
+        if step is None:
+            f = self.encoder.health_status(t, self.health_state, "healthy", 0.0, 0, False, self.comm_ok)
+        else:
+            f = self.encoder.health_status(t, self.health_state, step.map_hypothesis, step.map_probability,
+                                           len(step.alarms), bool(step.alarms), self.comm_ok)
+        return self._emit([f])
+
+    def _send_dm1(self, t: float) -> list[can.Message]:
+        self.next_due["dm1"] = t + self.periods["dm1"]
+        occurrences = self.diagnoser.occurrence_counts() if hasattr(self.diagnoser, "occurrence_counts") else {}
+        frames = dm1_codec.dm1_frames(self.db, self.catalogue, self.dm1_codes, occurrences, t)
+        return self._emit(frames)
+
+    def _schedule(self, t: float) -> list[can.Message]:
+        """Periodic work due at frame time t."""
+        if t == -math.inf:
+            return []
+        self._update_comm(t)
+        if not self.comm_ok and self.health_state != "COMM_FAULT" and self.last_step is not None:
+            # no vector comes while the ECU is silent: the health state must still change
+            self.health_state = "COMM_FAULT"
+            self.sink.json("/apu/health", t, {"t": t, "health_state": "COMM_FAULT", "decision": "unavailable",
+                                              "alarms": list(self.dm1_codes), "event": None})
+            out = self._send_health(t)
+        else:
+            out = []
+        if self._due("health", t):
+            out.extend(self._send_health(t))
+        step = self.last_step
+        if self._due("probs", t) and step is not None:
+            out.extend(self._emit(self.encoder.fault_probabilities(t, step.posterior)))
+        if self._due("est", t) and step is not None:
+            est = {n: float(step.state[i]) for i, n in enumerate(step.state_names)}
+            out.extend(self._emit(self.encoder.estimates(t, est)))
+        if self._due("heartbeat", t):
+            state = "NO_ECU" if not self.comm_ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
+            out.extend(self._emit([self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx,
+                                                          self.stats.error_total(), self.stats.clashes)]))
+        if self._due("dm1", t):
+            out.extend(self._send_dm1(t))
+        if self._due("stats", t):
+            self._log_stats(t)
+        return out
+
+    def _log_stats(self, t: float) -> None:
+        st = self.stats
+        rates = {}
+        if self._stats_prev_t is not None and t > self._stats_prev_t:
+            dt = t - self._stats_prev_t
+            for name, n in st.per_message.items():
+                rates[name] = (n - self._stats_prev_counts.get(name, 0)) / dt
+        self._stats_prev_t = t
+        self._stats_prev_counts = Counter(st.per_message)
+        self.sink.json("/gateway/stats", t, self.stats_record(t, rates))
+
+    def stats_record(self, t: float, rates: dict | None = None) -> dict:
+        st = self.stats
+        return {"t": t, "frames_rx": st.frames_rx, "frames_tx": st.frames_tx, "rates_fps": rates or {},
+                "errors": dict(st.errors), "unknown_ids": st.unknown_ids, "clashes": st.clashes,
+                "dropped": st.dropped, "log_errors": st.log_errors, "vectors": st.vectors,
+                "tx_errors": st.tx_errors}
+
+    def finish(self) -> None:
+        """Final stats record (end of a replay or a run)."""
+        if self.now != -math.inf:
+            self.sink.json("/gateway/stats", self.now, self.stats_record(self.now))

@@ -1,0 +1,1 @@
+"""The imperative shell around the pipeline: live buses, recorded files, signals, clocks."""

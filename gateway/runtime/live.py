@@ -1,0 +1,147 @@
+"""The live gateway: a python-can bus, the pipeline, the log, until stopped.
+
+The loop is single-threaded: recv with a short timeout, hand the frame (or the
+passing of time) to the pipeline, send what it returns. SIGINT and SIGTERM set a
+flag; the loop ends and the log is closed properly. A bus that fails (interface
+down, bus-off, socket error) is reported as COMM_FAULT through the pipeline's
+comm supervision, logged as a gap event, and reopened with exponential backoff.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import can
+
+from gateway.pipeline import Pipeline
+
+SO_RXQ_OVFL = 40  # linux/socket.h: ancillary data with the socket's drop counter
+
+
+@dataclass
+class LiveResult:
+    frames: int = 0
+    sent: int = 0
+    reconnects: int = 0
+    wall_s: float = 0.0
+    kernel_drops: int | None = None
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM (or by a caller) to end the loop."""
+
+    def __init__(self):
+        self.stop = False
+        self.signal: int | None = None
+
+    def __call__(self, signum, frame):
+        self.stop = True
+        self.signal = signum
+
+    def install(self):
+        previous = {}
+        for s in (signal.SIGINT, signal.SIGTERM):
+            try:
+                previous[s] = signal.signal(s, self)
+            except ValueError:  # not the main thread (tests): the caller sets .stop
+                pass
+        return previous
+
+
+def tune_socketcan(bus: can.BusABC, rcvbuf_bytes: int = 4 * 1024 * 1024) -> dict:
+    """Enlarge a socketcan socket's receive buffer and enable its drop counter where possible."""
+    info: dict = {}
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return info
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, rcvbuf_bytes)
+            break
+        except OSError:
+            continue
+    try:
+        info["rcvbuf"] = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    except OSError:
+        pass
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+        info["rxq_ovfl"] = True
+    except OSError:
+        info["rxq_ovfl"] = False
+    return info
+
+
+def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopFlag, *,
+             clock: Callable[[], float] = time.time, tick_s: float = 0.02, max_backoff_s: float = 5.0,
+             on_idle: Callable[[], None] | None = None, duration_s: float | None = None) -> LiveResult:
+    """Run until `stop.stop` (or `duration_s` of wall time). `clock` must be the clock of the bus's timestamps."""
+    res = LiveResult()
+    wall0 = time.monotonic()
+    bus = open_bus()
+    backoff = 0.1
+    last_tick = clock()
+    try:
+        while not stop.stop:
+            if duration_s is not None and time.monotonic() - wall0 >= duration_s:
+                break
+            try:
+                msg = bus.recv(timeout=tick_s)
+            except (can.CanError, OSError) as exc:
+                pipeline.event(clock(), "bus_error", f"receive failed: {exc}; reconnecting")
+                res.reconnects += 1
+                bus = _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s)
+                if bus is None:
+                    break
+                continue
+            if msg is None:
+                out = pipeline.tick(clock())
+                last_tick = clock()
+                if on_idle:
+                    on_idle()
+            else:
+                res.frames += 1
+                out = pipeline.on_frame(msg)
+                now = clock()
+                if now - last_tick >= tick_s:
+                    # frames keep coming but time must still pass for the periodic frames
+                    out = out + pipeline.tick(now)
+                    last_tick = now
+            for f in out:
+                try:
+                    bus.send(f)
+                    res.sent += 1
+                except (can.CanError, OSError):
+                    pipeline.stats.tx_errors += 1
+    finally:
+        try:
+            bus.shutdown()
+        except Exception:
+            pass
+        pipeline.finish()
+    res.wall_s = time.monotonic() - wall0
+    return res
+
+
+def _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s):
+    try:
+        bus.shutdown()
+    except Exception:
+        pass
+    t_lost = clock()
+    while not stop.stop:
+        time.sleep(backoff)
+        pipeline.tick(clock())  # COMM_FAULT shows while the bus is gone
+        try:
+            new = open_bus()
+        except Exception as exc:
+            backoff = min(max_backoff_s, backoff * 2)
+            pipeline.event(clock(), "bus_reopen_failed", f"{exc}; next try in {backoff:.1f} s")
+            continue
+        pipeline.event(clock(), "bus_gap", f"bus back after {clock() - t_lost:.2f} s")
+        return new
+    return None
