@@ -1,0 +1,138 @@
+"""The decode path, E2E checks, assembly and the gateway's encoder, against cantools on the real DBC."""
+
+import math
+
+import numpy as np
+import pytest
+from cantools.autosar.end_to_end import compute_profile2_crc
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gateway.assembly import Assembler
+from gateway.codec.decode import FastDecoder
+from gateway.codec.e2e import CounterMonitor, crc8h2f, protect
+from gateway.codec.encode import GatewayEncoder
+from gateway.contract import ECU_MESSAGES, e2e_data_id, load_database
+
+DB = load_database()
+DEC = FastDecoder(DB)
+
+
+def _frame(name, values, counter=0):
+    m = DB.get_message_by_name(name)
+    full = {s.name: 0 for s in m.signals}
+    full.update(values)
+    p = bytearray(m.encode(full, strict=False))
+    protect(p, e2e_data_id(m), counter)
+    return m, bytes(p)
+
+
+@settings(max_examples=400, deadline=None)
+@given(name=st.sampled_from(ECU_MESSAGES), payload=st.binary(min_size=8, max_size=8))
+def test_fast_decoder_equals_cantools_on_any_payload(name, payload):
+    m = DB.get_message_by_name(name)
+    p = bytearray(payload)
+    protect(p, e2e_data_id(m), p[1])
+    got = DEC.decode(m.frame_id, False, bytes(p), 0.0)
+    assert got.problem is None
+    ref = m.decode(bytes(p), decode_choices=False)
+    for sig in m.signals:
+        v = got.values[sig.name]
+        if v is None:  # only not-available or out-of-range values are withheld
+            assert sig.name in got.invalid
+            raw = (int.from_bytes(p, "little") >> sig.start) & ((1 << sig.length) - 1)
+            if got.invalid[sig.name] == "not_available":
+                assert raw == (1 << sig.length) - 1
+            else:
+                assert ref[sig.name] < sig.minimum or ref[sig.name] > sig.maximum
+        else:
+            assert v == pytest.approx(float(ref[sig.name]), abs=1e-9)
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=st.binary(min_size=1, max_size=8), data_id=st.integers(0, 255))
+def test_crc_equals_cantools_profile2(payload, data_id):
+    if len(payload) < 2:
+        return
+    assert crc8h2f(payload[1:], data_id) == compute_profile2_crc(payload, data_id)
+
+
+def test_wrong_dlc_failed_crc_and_not_available_are_reported():
+    m, p = _frame("APU_EngineData1", {"RotorSpeed": 50500, "EGT": 900, "FuelFlow": 120})
+    assert DEC.decode(m.frame_id, False, p[:6], 0.0).problem == "dlc"
+    bad = bytearray(p)
+    bad[3] ^= 0x01
+    assert DEC.decode(m.frame_id, False, bytes(bad), 0.0).problem == "crc"
+    na = bytearray(p)
+    na[2:4] = b"\xff\xff"
+    protect(na, e2e_data_id(m), 0)
+    d = DEC.decode(m.frame_id, False, bytes(na), 0.0)
+    assert d.problem is None and d.values["RotorSpeed"] is None and d.invalid["RotorSpeed"] == "not_available"
+    assert d.values["EGT"] == pytest.approx(900)
+    assert DEC.decode(0x7FF, False, p, 0.0) is None  # unknown id
+
+
+def test_counter_monitor_tells_lost_repeated_and_out_of_order():
+    c = CounterMonitor()
+    assert c.check("m", 3) is None
+    assert c.check("m", 4) is None
+    assert c.check("m", 7) == "counter_lost" and c.lost["m"] == 2
+    assert c.check("m", 7) == "counter_repeat"
+    assert c.check("m", 6) == "counter_order"
+    assert c.check("m", 7) is None
+    assert c.check("m", 0) == "counter_lost"  # wraps mod 16: 7 -> 0 skips 8 frames
+    for _ in range(5):
+        c.check("m", 0)
+    assert c.stuck("m", 5)
+
+
+def _decoded(name, values, t, counter=0):
+    m, p = _frame(name, values, counter)
+    return DEC.decode(m.frame_id, False, p, t)
+
+
+def test_assembler_steps_on_frame_time_and_marks_stale_channels():
+    a = Assembler(DB, step_s=0.02, stale_factor=2.5)
+    v = None
+    t = 0.0
+    vectors = []
+    for k in range(10):
+        t = k * 0.01
+        v = a.add(_decoded("APU_EngineData1", {"RotorSpeed": 1000 + k, "EGT": 500, "FuelFlow": 10}, t, k))
+        if v is not None:
+            vectors.append(v)
+        if k == 0:
+            a.add(_decoded("APU_EngineData2", {"OilPressure": 300, "OilTemp": 50, "Vibration": 1}, t))
+    # a vector every 20 ms of frame time, stamped with the frame's time
+    assert [round(x.t, 3) for x in vectors] == [0.0, 0.02, 0.04, 0.06, 0.08]
+    first, last = vectors[1], vectors[-1]  # vectors[0] came before EngineData2 arrived
+    assert first.valid[2] and first.y[2] == pytest.approx(300)
+    # EngineData2 (20 ms cycle) last seen at t=0: stale after 50 ms, left out, never zero
+    assert not last.valid[2] and math.isnan(last.y[2])
+    assert last.valid[0] and last.y[0] == pytest.approx(1008)
+    # a late frame (timestamp before the clock) updates values but does not trigger a step
+    assert a.add(_decoded("APU_EngineData1", {"RotorSpeed": 5, "EGT": 500, "FuelFlow": 10}, 0.05)) is None
+
+
+def test_encoder_frames_decode_with_cantools_and_pass_e2e():
+    enc = GatewayEncoder(DB)
+    frames = enc.fault_probabilities(1.0, np.array([0.7, 0.1, 0.05, 0.05, 0.04, 0.03, 0.02, 0.01]))
+    frames += enc.estimates(1.0, {"rotor_speed": 50500.0, "egt": 905.5, "oil_pressure": 420.0,
+                                  "fuel_flow": 118.2, "vibration": 3.3})
+    frames.append(enc.health_status(1.0, "CAUTION", "oil_pressure_drop", 0.97, 1, True, True))
+    frames.append(enc.heartbeat(1.0, "RUNNING", "OK", 70000, 3, 0))
+    decoded = {}
+    for f in frames:
+        m = DB.get_message_by_frame_id(f.arbitration_id)
+        assert f.data[0] == compute_profile2_crc(f.data, e2e_data_id(m))
+        decoded.setdefault(m.name, {}).update(DB.decode_message(f.arbitration_id, f.data))
+    assert decoded["GW_FaultProbabilities"]["P_healthy"] == pytest.approx(0.7, abs=2e-5)
+    assert decoded["GW_FaultProbabilities"]["P_unknown"] == pytest.approx(0.01, abs=2e-5)
+    assert decoded["GW_Estimates"]["EGTEst"] == pytest.approx(905.5, abs=0.05)
+    assert decoded["GW_Estimates"]["VibrationEst"] == pytest.approx(3.3, abs=0.005)
+    assert str(decoded["GW_HealthStatus"]["HealthState"]) == "CAUTION"
+    assert str(decoded["GW_HealthStatus"]["MapHypothesis"]) == "oil_pressure_drop"
+    assert decoded["GW_Heartbeat"]["RxFrameCount"] == 70000 & 0xFFFF
+    # counters roll per message
+    probs = [f for f in frames if f.arbitration_id == DB.get_message_by_name("GW_FaultProbabilities").frame_id]
+    assert [f.data[1] & 0x0F for f in probs] == [0, 1, 2]
