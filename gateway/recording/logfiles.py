@@ -312,10 +312,14 @@ def _read_asc(p: Path, col: _Collector) -> Iterator[can.Message]:
     def wrap(fn):
         def safe(line: str, kwargs: dict):
             try:
-                return fn(line, kwargs)
+                msg = fn(line, kwargs)
             except Exception as exc:  # noqa: BLE001 - python-can raises Index/Value/Key errors on garbage
                 col.add(feeder.lineno, feeder.line, f"unreadable ASC frame: {type(exc).__name__}: {exc}")
                 return None
+            if msg is not None and not (msg.is_remote_frame or msg.is_error_frame) and len(msg.data) != msg.dlc:
+                col.add(feeder.lineno, feeder.line, f"dlc {msg.dlc} but {len(msg.data)} data bytes")
+                return None
+            return msg
         return safe
 
     def safe_date(s: str) -> float:
@@ -338,6 +342,10 @@ def _read_asc(p: Path, col: _Collector) -> Iterator[can.Message]:
         col.add(feeder.lineno, feeder.line, f"ASC reader stopped: {type(exc).__name__}: {exc}")
 
 
+# PEAK record types that are not CAN data frames (status, error counter, error, event; v1.0 bus info)
+_TRC_NON_FRAME = frozenset(("ST", "EC", "ER", "EV", "Warng", "Error", "FFFFFFFF"))
+
+
 def _read_trc(p: Path, col: _Collector) -> Iterator[can.Message]:
     from can.io.trc import TRCReader
 
@@ -351,7 +359,11 @@ def _read_trc(p: Path, col: _Collector) -> Iterator[can.Message]:
         except Exception as exc:  # noqa: BLE001
             col.add(feeder.lineno, feeder.line, f"unreadable TRC line: {type(exc).__name__}: {exc}")
             return None
-        if msg is not None and msg.dlc is not None and msg.data is not None and not msg.is_remote_frame \
+        if msg is None:
+            if not _TRC_NON_FRAME.intersection(cols[:8]):
+                col.add(feeder.lineno, feeder.line, "not a TRC frame line")
+            return None
+        if msg.dlc is not None and msg.data is not None and not msg.is_remote_frame \
                 and len(msg.data) != msg.dlc and not msg.is_fd:
             col.add(feeder.lineno, feeder.line, f"dlc {msg.dlc} but {len(msg.data)} data bytes")
             return None
@@ -375,12 +387,22 @@ def _read_blf(p: Path, col: _Collector) -> Iterator[can.Message]:
     except Exception as exc:  # noqa: BLE001
         col.add(None, "", f"not a BLF file: {type(exc).__name__}: {exc}", 0)
         return
+    n = 0
     try:
         with reader:
             for msg in reader:
+                n += 1
                 yield msg
     except Exception as exc:  # noqa: BLE001 - truncated or corrupted object
         col.add(None, "", f"BLF reader stopped (truncated or corrupted object): {type(exc).__name__}: {exc}")
+        return
+    # python-can stops silently at a cut-off object: compare with what the header promised
+    size = p.stat().st_size
+    if reader.file_size and size < reader.file_size:
+        col.add(None, "", f"truncated: {size} of {reader.file_size} bytes the BLF header announces; "
+                f"{n} frames read, the rest is lost", size)
+    elif reader.object_count and n < reader.object_count and reader.object_count < 2**31:
+        pass  # object_count counts all objects (containers, events), not frames: not a reliable check
 
 
 _READERS: dict[str, Callable[[Path, _Collector], Iterator[can.Message]]] = {
