@@ -284,7 +284,8 @@ def _logreader_frames(p: Path, problems: list) -> Iterator[can.Message]:
         finally:
             reader.stop()
     if n == 0:
-        what = f"{len(problems)} unreadable lines" if problems else "no frames"
+        what = (f"{len(problems)} unreadable lines; first: {problems[0]}" if problems
+                else "no frames in it")
         raise UsageError(f"{p}: nothing to play ({what})")
 
 
