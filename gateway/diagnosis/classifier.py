@@ -1,0 +1,171 @@
+"""Recursive Bayesian fault classifier: Gaussian likelihoods (eq. 9) and an HMM forward step.
+
+Likelihood (paper eq. 9), per mixture component c of hypothesis F_i::
+
+    log N(s; mu_c, Sigma_c) = -1/2 (s - mu_c)^T Sigma_c^{-1} (s - mu_c) - 1/2 log|Sigma_c| - d/2 log(2 pi)
+    log p(s | F_i)          = logsumexp_c ( log w_c + log N(s; mu_c, Sigma_c) )      (sum_c w_c = 1)
+
+A fault whose sign or sensor is not known in advance (a sensor bias on any of five
+sensors, up or down) is a mixture of such Gaussians; every other hypothesis has one
+component. `unknown` has mean 0 and the healthy covariance inflated by `unknown_inflation`,
+so a signature far from every catalogued one ends there instead of in a wrong fault.
+
+Recursion (HMM forward step, log domain)::
+
+    M[i, j]     = P(F_j at step k | F_i at step k-1)       rows sum to 1 (row-stochastic)
+    log prior_k = log( M^T pi_{k-1} )
+    log pi_k    = kappa log p(s_k | F) + log prior_k - logsumexp(...)
+
+kappa (`likelihood_temper`, 0 < kappa <= 1) discounts successive signatures that are
+correlated in time (the health estimates move slowly): kappa ~ 1 / (samples per
+correlation time). With M = I and kappa = 1 this is exactly the paper's eq. 10,
+P(F_i | r_1:k) ∝ p(r_k | F_i) P(F_i | r_1:k-1), which saturates: once P(healthy) is
+~1 - 1e-300 a fault starting later needs as many steps to win as healthy had to build
+up. The transition probabilities put a floor under every hypothesis, so the posterior
+follows a fault that starts or clears mid-run.
+
+Decisions: MAP (argmax pi); threshold (the MAP fault when 1 - pi_healthy >= beta, else
+healthy); Bayes risk (argmin_j sum_i C[j, i] pi_i with C[j, i] the cost of deciding j
+when i is true).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gateway.contract import HYPOTHESES
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def logsumexp(a: np.ndarray) -> float:
+    """log sum exp(a) for a 1-D array, without scipy's per-call overhead."""
+    m = a.max()
+    if not np.isfinite(m):
+        return float(m)
+    return float(m + math.log(np.exp(a - m).sum()))
+
+
+class GaussianMixtureLikelihood:
+    """log p(s | F_i) for every hypothesis, from stacked components (precomputed factors)."""
+
+    def __init__(self, means: np.ndarray, covs: np.ndarray, weights: np.ndarray, owner: np.ndarray,
+                 n_hyp: int):
+        self.means = np.asarray(means, float)           # (C, d)
+        self.covs = np.asarray(covs, float)             # (C, d, d)
+        self.weights = np.asarray(weights, float)       # (C,)
+        self.owner = np.asarray(owner, int)             # (C,) hypothesis index
+        self.n_hyp = n_hyp
+        C, d = self.means.shape
+        self.d = d
+        L = np.linalg.cholesky(self.covs)
+        self.Linv = np.linalg.inv(L)                    # (C, d, d): z = Linv (s - mu)
+        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+        self.const = np.log(self.weights) - 0.5 * logdet - 0.5 * d * LOG_2PI   # (C,)
+        # padded (H, Cmax) index table for a vectorised logsumexp per hypothesis
+        counts = np.bincount(self.owner, minlength=n_hyp)
+        if (counts == 0).any():
+            raise ValueError("every hypothesis needs at least one component")
+        cmax = counts.max()
+        self.table = np.full((n_hyp, cmax), C, int)     # C -> points at a -inf slot
+        fill = np.zeros(n_hyp, int)
+        for c, h in enumerate(self.owner):
+            self.table[h, fill[h]] = c
+            fill[h] += 1
+        self._buf = np.full(C + 1, -np.inf)
+
+    def component_logpdf(self, s: np.ndarray) -> np.ndarray:
+        """log N(s; mu_c, Sigma_c) for every component c (without the weight)."""
+        z = np.einsum("cij,cj->ci", self.Linv, s - self.means)
+        return self.const - np.log(self.weights) - 0.5 * np.einsum("ci,ci->c", z, z)
+
+    def loglik(self, s: np.ndarray) -> np.ndarray:
+        """log p(s | F_i), (H,)."""
+        z = np.einsum("cij,cj->ci", self.Linv, s - self.means)
+        buf = self._buf
+        buf[:-1] = self.const - 0.5 * np.einsum("ci,ci->c", z, z)
+        g = buf[self.table]                               # (H, Cmax)
+        m = g.max(axis=1)
+        return m + np.log(np.exp(g - m[:, None]).sum(axis=1))
+
+
+def transition_matrix(n_hyp: int, dt: float, onset_rate: float, clear_rate: float,
+                      switch_rate: float) -> np.ndarray:
+    """Row-stochastic M for one step of dt seconds (hypothesis 0 = healthy).
+
+    M[0, j]  = p_onset / (n-1)   healthy -> each other hypothesis, p_onset = 1 - exp(-onset_rate dt)
+    M[i, 0]  = p_clear           fault -> healthy,                 p_clear = 1 - exp(-clear_rate dt)
+    M[i, j]  = p_switch / (n-2)  fault -> another fault
+    diagonal = 1 - the rest of its row.
+    """
+    p_on = 1.0 - math.exp(-onset_rate * dt)
+    p_cl = 1.0 - math.exp(-clear_rate * dt)
+    p_sw = 1.0 - math.exp(-switch_rate * dt)
+    M = np.zeros((n_hyp, n_hyp))
+    M[0, 1:] = p_on / (n_hyp - 1)
+    for i in range(1, n_hyp):
+        M[i, 0] = p_cl
+        others = [j for j in range(1, n_hyp) if j != i]
+        M[i, others] = p_sw / len(others)
+    M[np.arange(n_hyp), np.arange(n_hyp)] = 0.0
+    M[np.arange(n_hyp), np.arange(n_hyp)] = 1.0 - M.sum(axis=1)
+    return M
+
+
+class RecursiveClassifier:
+    """pi_k ∝ L_k^kappa ⊙ (M^T pi_{k-1}), in the log domain; decisions by MAP, threshold, risk."""
+
+    def __init__(self, likelihood: GaussianMixtureLikelihood, M: np.ndarray, prior: np.ndarray,
+                 kappa: float = 1.0, cost: np.ndarray | None = None, floor: float = 1e-12):
+        self.lik = likelihood
+        self.M = np.asarray(M, float)
+        self.MT = np.ascontiguousarray(self.M.T)
+        self.prior = np.asarray(prior, float) / np.sum(prior)
+        self.kappa = float(kappa)
+        self.floor = float(floor)
+        n = len(self.prior)
+        self.cost = np.asarray(cost, float) if cost is not None else 1.0 - np.eye(n)
+        self.reset()
+
+    def reset(self) -> None:
+        self.posterior = self.prior.copy()
+        self.log_posterior = np.log(self.posterior)
+        self.loglik = np.zeros(len(self.prior))
+
+    def step(self, s: np.ndarray, extra_loglik: np.ndarray | None = None) -> np.ndarray:
+        """One forward step with signature s (and optional extra log-likelihood terms)."""
+        ll = self.lik.loglik(s)
+        if extra_loglik is not None:
+            ll = ll + extra_loglik
+        return self.step_loglik(ll)
+
+    def step_loglik(self, ll: np.ndarray) -> np.ndarray:
+        """Forward step from given log-likelihoods log p(s_k | F_i) (H,)."""
+        self.loglik = ll
+        pred = self.MT @ self.posterior
+        np.maximum(pred, self.floor, out=pred)   # keeps log finite; far below any decision level
+        a = self.kappa * ll + np.log(pred)
+        m = a.max()
+        a -= m + math.log(np.exp(a - m).sum())
+        self.log_posterior = a
+        self.posterior = np.exp(a)
+        return self.posterior
+
+    # -- decisions ------------------------------------------------------------------------------
+    def decide_map(self) -> int:
+        return int(np.argmax(self.posterior))
+
+    def decide_threshold(self, beta: float) -> int:
+        """The MAP non-healthy hypothesis when 1 - pi_healthy >= beta, else 0 (healthy)."""
+        if 1.0 - self.posterior[0] >= beta:
+            return 1 + int(np.argmax(self.posterior[1:]))
+        return 0
+
+    def decide_risk(self) -> int:
+        """argmin_j sum_i C[j, i] pi_i (C[j, i]: cost of deciding j when i is true)."""
+        return int(np.argmin(self.cost @ self.posterior))
+
+
+__all__ = ["GaussianMixtureLikelihood", "RecursiveClassifier", "transition_matrix", "logsumexp", "HYPOTHESES"]

@@ -1,0 +1,221 @@
+"""Diagnoser: MeasurementVector in, DiagnosisStep out (EKF -> signature -> classifier -> alarms).
+
+    d = Diagnoser(load_config())
+    step = d.step(m)          # one per assembled measurement vector
+    d.set_comm_ok(False, t)   # the pipeline saw the ECU go silent -> COMM_FAULT
+
+No I/O; every number comes from the configuration (gateway/data/diagnosis.toml).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.contract import HYPOTHESES
+from gateway.diagnosis.alarms import AlarmLatch, FaultEvent
+from gateway.diagnosis.classifier import GaussianMixtureLikelihood, RecursiveClassifier, transition_matrix
+from gateway.diagnosis.signature import SIGNATURE_NAMES, START_MODES, SignatureTracker
+from gateway.estimation.ekf import Ekf
+from gateway.estimation.model import IA, N_STATE, STATE_NAMES, ApuModel, ModelParams
+from gateway.faults.catalogue import FaultCatalogue
+from gateway.records import MeasurementVector
+
+H_INDEX = {h: i for i, h in enumerate(HYPOTHESES)}
+S_INDEX = {s: i for i, s in enumerate(SIGNATURE_NAMES)}
+
+
+@dataclass
+class DiagnosisStep:
+    t: float
+    state: np.ndarray
+    state_names: tuple
+    std: np.ndarray
+    y_pred: np.ndarray
+    innovation: np.ndarray
+    normalized: np.ndarray
+    nis: float
+    dof: int
+    gated: np.ndarray
+    posterior: np.ndarray
+    map_hypothesis: str
+    map_probability: float
+    decision: str
+    alarms: tuple
+    health_state: str
+    events: list = field(default_factory=list)
+    signature: np.ndarray | None = None
+    stuck: np.ndarray | None = None
+
+
+def build_likelihood(cc: dict, d: int = len(SIGNATURE_NAMES)) -> GaussianMixtureLikelihood:
+    """The mixture components of every hypothesis from [classifier] (see classifier.py)."""
+    sig0 = np.asarray(cc["healthy_sigma"], float)
+    S0 = np.diag(sig0 ** 2)
+    m, s = float(cc["fault_magnitude"]), float(cc["fault_spread"])
+    means, covs, weights, owner = [], [], [], []
+
+    def unit(**kw):
+        v = np.zeros(d)
+        for k, val in kw.items():
+            v[S_INDEX[k]] = val
+        return v / np.linalg.norm(v)
+
+    def add(hyp, directions):
+        for dvec in directions:
+            means.append(m * dvec)
+            covs.append(S0 + s * s * np.outer(dvec, dvec))
+            weights.append(1.0 / len(directions))
+            owner.append(H_INDEX[hyp])
+
+    means.append(np.zeros(d)); covs.append(S0); weights.append(1.0); owner.append(0)
+    add("egt_overtemp", [unit(egt_offset=1.0)])
+    add("hung_start", [unit(accel_deficit=1.0)])
+    add("oil_pressure_drop", [unit(oil_offset=-1.0)])
+    c = float(cc["fuel_egt_coupling"])
+    add("fuel_flow_anomaly", [unit(fuel_metering=1.0, egt_offset=c), unit(fuel_metering=-1.0, egt_offset=-c)])
+    add("high_vibration", [unit(vib_excess=1.0)])
+    cs = float(cc["fuel_sensor_egt_coupling"])
+    sensor_dirs = []
+    for sign in (1.0, -1.0):
+        sensor_dirs += [unit(speed_offset=sign), unit(egt_offset=sign), unit(oil_offset=sign),
+                        unit(fuel_metering=sign, egt_offset=sign * cs), unit(vib_excess=sign)]
+    add("sensor_fault", sensor_dirs)
+    means.append(np.zeros(d)); covs.append(S0 * float(cc["unknown_inflation"]))
+    weights.append(1.0); owner.append(H_INDEX["unknown"])
+    return GaussianMixtureLikelihood(np.array(means), np.array(covs), np.array(weights), np.array(owner),
+                                     len(HYPOTHESES))
+
+
+def cost_matrix(cc: dict, n: int = len(HYPOTHESES)) -> np.ndarray:
+    """C[j, i]: cost of deciding j when i is true."""
+    C = np.full((n, n), float(cc["cost_wrong_fault"]))
+    C[0, :] = float(cc["cost_missed"])
+    C[:, 0] = float(cc["cost_false_alarm"])
+    np.fill_diagonal(C, 0.0)
+    return C
+
+
+def build_classifier(cfg: dict) -> RecursiveClassifier:
+    cc = cfg["classifier"]
+    n = len(HYPOTHESES)
+    M = transition_matrix(n, float(cc["step_s"]), float(cc["onset_rate_per_s"]),
+                          float(cc["clear_rate_per_s"]), float(cc["switch_rate_per_s"]))
+    ph = float(cc["prior_healthy"])
+    prior = np.full(n, (1.0 - ph) / (n - 1))
+    prior[0] = ph
+    return RecursiveClassifier(build_likelihood(cc), M, np.maximum(prior, 1e-12),
+                               kappa=float(cc["likelihood_temper"]), cost=cost_matrix(cc))
+
+
+def build_ekf(cfg: dict, model: ApuModel | None = None) -> Ekf:
+    ec = cfg["ekf"]
+    model = model or ApuModel(ModelParams.from_config(cfg["model"]))
+    q = np.concatenate([ec["q_physical"], ec["q_health"]]).astype(float) ** 2
+    p0 = np.concatenate([ec["p0_physical"], ec["p0_health"]]).astype(float)
+    return Ekf(model, q, np.asarray(ec["r_sigma"], float), np.zeros(N_STATE), p0,
+               gate_sigma=float(ec["gate_sigma"]), gate_max_consecutive=int(ec["gate_max_consecutive"]),
+               dt_min=float(ec["dt_min"]), dt_max=float(ec["dt_max"]))
+
+
+class Diagnoser:
+    """The whole diagnosis chain for one APU."""
+
+    def __init__(self, config: dict | None = None):
+        if config is None:
+            from gateway.config import load_config
+            config = load_config()
+        self.config = config
+        ec, sc, cc, ac = config["ekf"], config["signature"], config["classifier"], config["alarms"]
+        self.model = ApuModel(ModelParams.from_config(config["model"]))
+        self.ekf = build_ekf(config, self.model)
+        self.q_run = self.ekf.q_density.copy()
+        self.q_start = self.q_run.copy()
+        self.q_start[IA] = float(ec["q_accel_deficit_start"]) ** 2
+        self.classifier = build_classifier(config)
+        self.signature = SignatureTracker(
+            np.asarray(sc["scale"], float), float(sc["tau_ref_s"]), float(sc["tau_ref_transient_s"]),
+            float(sc["transient_hold_s"]), float(sc["setpoint_step_rpm"]), float(sc["load_step_kw"]),
+            float(sc["bleed_step_pct"]), float(sc["freeze_below_healthy"]))
+        self.catalogue = FaultCatalogue.default()
+        self.alarms = AlarmLatch(float(ac["raise_s"]), float(ac["clear_s"]), float(ac["clear_probability"]),
+                                 float(ac["advisory_probability"]), self.catalogue)
+        self.beta = float(cc["beta"])
+        self.rule = str(cc["decision_rule"])
+        if self.rule not in ("threshold", "map", "risk"):
+            from gateway.errors import UsageError
+            raise UsageError(f"classifier.decision_rule = {self.rule!r}: use threshold, map or risk")
+        self.stuck_samples = int(sc["stuck_samples"])
+        self.invalid_timeout_s = float(sc["invalid_timeout_s"])
+        self.stuck_log_lr = float(cc["stuck_log_lr"])
+        self.u = np.asarray(ec["u_default"], float).copy()
+        self._initialised = np.zeros(5, bool)
+        self._last_y = np.full(5, np.nan)
+        self._repeat = np.zeros(5, int)
+        self._last_valid_t = np.full(5, np.nan)
+        self._t_prev: float | None = None
+        self._extra = np.zeros(len(HYPOTHESES))
+        self._sensor_idx = H_INDEX["sensor_fault"]
+
+    def set_comm_ok(self, ok: bool, t: float) -> None:
+        self.alarms.set_comm_ok(ok, t)
+
+    def _initialise_channels(self, y: np.ndarray, valid: np.ndarray) -> None:
+        """Start each physical state at its first valid measurement (the filter then converges)."""
+        new = valid & ~self._initialised
+        if new.any():
+            x = self.ekf.x
+            for i in np.flatnonzero(new):
+                x[i] = y[i]
+            self._initialised |= new
+
+    def step(self, m: MeasurementVector) -> DiagnosisStep:
+        t = float(m.t)
+        y = np.asarray(m.y, float)
+        valid = np.asarray(m.valid, bool) & np.isfinite(y)
+        uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
+        self.u[uv] = np.asarray(m.u, float)[uv]          # hold the last valid input
+        u = self.u
+        # data quality: exact repeats (stuck sensor) and long invalidity
+        same = valid & (y == self._last_y)
+        self._repeat = np.where(same, self._repeat + 1, 0)
+        self._last_y = np.where(valid, y, self._last_y)
+        stuck = self._repeat >= self.stuck_samples
+        self._last_valid_t[valid] = t
+        never = np.isnan(self._last_valid_t)
+        long_invalid = ~valid & ~never & (t - np.nan_to_num(self._last_valid_t) > self.invalid_timeout_s)
+        use = valid & ~stuck
+        if not self._initialised.all():
+            self._initialise_channels(y, use)
+        dt = 0.0 if self._t_prev is None else t - self._t_prev
+        self._t_prev = t
+        q = self.q_start if u[0] in START_MODES else self.q_run
+        self.ekf.step(t, y, use, u, q)
+        x = self.ekf.x
+        post_prev_healthy = float(self.classifier.posterior[0])
+        s = self.signature.step(t, max(dt, 0.0), x, u, post_prev_healthy)
+        extra = self._extra
+        extra[self._sensor_idx] = self.stuck_log_lr if stuck.any() else 0.0
+        post = self.classifier.step(s, extra)
+        if self.rule == "threshold":
+            k = self.classifier.decide_threshold(self.beta)
+        elif self.rule == "map":
+            k = self.classifier.decide_map()
+        else:
+            k = self.classifier.decide_risk()
+        decision = HYPOTHESES[k]
+        dq_ok = not (stuck.any() or long_invalid.any())
+        events: list[FaultEvent] = self.alarms.step(t, decision, post, dq_ok)
+        kmap = int(np.argmax(post))
+        ekf = self.ekf
+        return DiagnosisStep(
+            t=t, state=x.copy(), state_names=STATE_NAMES, std=ekf.std(), y_pred=ekf.y_pred.copy(),
+            innovation=ekf.innovation.copy(), normalized=ekf.normalized.copy(), nis=ekf.nis, dof=ekf.dof,
+            gated=ekf.gated.copy(), posterior=post.copy(), map_hypothesis=HYPOTHESES[kmap],
+            map_probability=float(post[kmap]), decision=decision, alarms=self.alarms.alarms,
+            health_state=self.alarms.health_state, events=events, signature=s.copy(), stuck=stuck,
+        )
+
+
+__all__ = ["Diagnoser", "DiagnosisStep", "build_classifier", "build_ekf", "build_likelihood"]

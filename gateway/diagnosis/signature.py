@@ -1,0 +1,88 @@
+"""Fault signatures that persist: health-parameter deviations from the unit's own healthy reference.
+
+Why an EKF's innovation alone cannot carry a persistent fault: the filter explains any
+lasting discrepancy between y and h(x) by moving its states; after a few time constants
+the innovation is white again and the fault is invisible (the pitfall in design.md).
+
+What is done instead:
+
+1. The state carries health parameters theta (EGT offset, oil-pressure offset, fuel
+   metering factor, vibration excess, acceleration deficit, speed sensor offset) as random
+   walks with small process noise. A fault is a lasting change of one or two of them; the
+   filter moves theta, not the physical states, to explain it, and theta stays where the
+   fault put it for as long as the fault lasts, because a random walk has no pull back to
+   zero. The fault is absorbed into theta, and theta is exactly what the classifier reads.
+
+2. A healthy unit is not the nominal model either (unit-to-unit spread of a few percent,
+   mismatch that depends on the operating point), so theta of a healthy unit is not 0.
+   The signature is therefore the deviation from a reference learned on this unit::
+
+       s_k = (theta_k - theta_ref_k) / scale
+       theta_ref_k = theta_ref_{k-1} + (theta_k - theta_ref_{k-1}) (1 - exp(-dt / tau))
+
+   with tau = tau_ref_transient_s during start, mode changes and set-point/load/bleed
+   steps (the mismatch moves there, and the reference follows it quickly) and
+   tau = tau_ref_s (tens of seconds) in steady operation; the reference is frozen while
+   the healthy posterior is below freeze_below_healthy (a fault being detected is never
+   learned as normal). A fault that starts mid-run is a change over a ramp of seconds:
+   fast against tau_ref_s, so it shows in s_k at full size and stays there.
+   accel_deficit has reference 0 (it is only estimated during the start, where a hung
+   start is the fault itself).
+
+3. Data quality is a separate observation: a channel whose raw value repeats exactly for
+   stuck_samples steps (the noise of a live sensor makes that improbable) is flagged
+   stuck and left out of the update, and gives sensor_fault an extra likelihood.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gateway.estimation.model import HEALTH, HEALTH_NAMES, U_BLEED, U_LOAD, U_MODE, U_SP
+
+SIGNATURE_NAMES: tuple[str, ...] = HEALTH_NAMES
+I_ACCEL = SIGNATURE_NAMES.index("accel_deficit")
+START_MODES = (1.0, 2.0)           # START, ACCEL (gateway.contract.MODES)
+STEADY_MODES = (3.0, 4.0)          # RUN, LOAD
+
+
+class SignatureTracker:
+    """Keeps theta_ref and turns the EKF's health estimates into the signature s_k."""
+
+    def __init__(self, scale: np.ndarray, tau_ref_s: float, tau_ref_transient_s: float,
+                 transient_hold_s: float, setpoint_step_rpm: float, load_step_kw: float,
+                 bleed_step_pct: float, freeze_below_healthy: float):
+        self.scale = np.asarray(scale, float)
+        self.tau_ref_s = tau_ref_s
+        self.tau_ref_transient_s = tau_ref_transient_s
+        self.transient_hold_s = transient_hold_s
+        self.steps = np.array([setpoint_step_rpm, load_step_kw, bleed_step_pct])
+        self.freeze_below_healthy = freeze_below_healthy
+        self.reference: np.ndarray | None = None
+        self.signature = np.zeros(len(SIGNATURE_NAMES))
+        self._u_last: np.ndarray | None = None
+        self._mode_last = None
+        self._transient_until = -math.inf
+        self.transient = True
+
+    def step(self, t: float, dt: float, x: np.ndarray, u: np.ndarray, p_healthy: float) -> np.ndarray:
+        theta = x[HEALTH]
+        uop = np.array([u[U_SP], u[U_LOAD], u[U_BLEED]])
+        mode = u[U_MODE]
+        if self._u_last is not None and (np.any(np.abs(uop - self._u_last) > self.steps) or mode != self._mode_last):
+            self._transient_until = t + self.transient_hold_s
+            self._u_last = uop
+        if self._u_last is None:
+            self._u_last = uop
+        self._mode_last = mode
+        self.transient = t < self._transient_until or mode not in STEADY_MODES
+        if self.reference is None:
+            self.reference = theta.copy()
+        if p_healthy >= self.freeze_below_healthy:
+            tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
+            self.reference += (theta - self.reference) * (1.0 - math.exp(-dt / tau))
+        self.reference[I_ACCEL] = 0.0
+        self.signature = (theta - self.reference) / self.scale
+        return self.signature

@@ -1,0 +1,210 @@
+"""The gateway's own model of the APU: x_{k+1} = f(x_k, u_k, dt), y_k = h(x_k), with analytic Jacobians.
+
+This model is the gateway's, written from the physics in design.md and the sensor
+datasheets, never from the simulator's plant. Its coefficients are identified from
+healthy data by least squares (gateway.estimation.calibrate) and kept in
+gateway/data/diagnosis.toml, table [model].
+
+State x (STATE_NAMES order)::
+
+    0 rotor_speed      N    rpm    true spool speed
+    1 egt              T    K      true exhaust gas temperature
+    2 oil_pressure     P    kPa    true oil pressure at the pump outlet
+    3 fuel_flow        W    kg/h   true metered fuel flow
+    4 vibration        V    mm/s   true case vibration (RMS)
+    5 egt_offset       dT   K      EGT above its fuel-air schedule        (health, random walk)
+    6 oil_offset       dP   kPa    oil pressure above its speed schedule  (health, random walk)
+    7 fuel_metering    eta  -      fuel flow / what FuelCommand implies - 1 (health, random walk)
+    8 vib_excess       dV   mm/s   vibration above its speed^2 schedule   (health, random walk)
+    9 accel_deficit    a    -      fraction of the commanded speed the spool falls short of (health)
+   10 speed_offset     bN   rpm    speed sensor reading minus true speed  (health, random walk)
+
+Inputs u (gateway.contract.INPUT_NAMES order): mode, speed_setpoint (rpm), fuel_command (%),
+generator_load (kW), bleed_demand (%), starter_on, inlet_temp (K), ambient_pressure (kPa).
+
+Each physical state is a first-order lag towards a steady-state schedule, discretised
+exactly for any dt (so a long gap between frames cannot make it unstable)::
+
+    e_j   = exp(-dt / tau_j)
+    x_j'  = s_j(x, u) + (x_j - s_j(x, u)) e_j          (physical states)
+    x_h'  = x_h                                        (health parameters: random walks)
+
+with the schedules (Nr = max(N / n_ref, nr_min), pr = ambient_pressure / 101.325,
+L = generator_load / load_ref, B = bleed_demand / 100)::
+
+    s_N = N_sp (1 - a)                                        speed governor holds the set point
+    s_W = (1 + eta) (w0 + w1 FuelCommand)                     fuel metering
+    s_T = T_in + e0 + e1 q + dT,  q = W / (Nr pr)             EGT rises with fuel-air ratio
+    s_P = p0 + p1 Nr + p2 Nr^2 + dP                           oil pump on spool speed
+    s_V = v0 + v2 Nr^2 + dV                                   imbalance force ~ speed^2
+
+and the measurement (linear, so H is constant)::
+
+    h(x) = [N + bN, T, P, W, V]
+
+F = df/dx is computed analytically in `jacobian_f`; H = dh/dx in `jacobian_h`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+STATE_NAMES: tuple[str, ...] = (
+    "rotor_speed", "egt", "oil_pressure", "fuel_flow", "vibration",
+    "egt_offset", "oil_offset", "fuel_metering", "vib_excess", "accel_deficit", "speed_offset",
+)
+STATE_UNITS: tuple[str, ...] = ("rpm", "K", "kPa", "kg/h", "mm/s", "K", "kPa", "", "mm/s", "", "rpm")
+N_STATE = len(STATE_NAMES)
+N_MEAS = 5
+PHYSICAL = slice(0, 5)
+HEALTH = slice(5, N_STATE)
+HEALTH_NAMES: tuple[str, ...] = STATE_NAMES[5:]
+
+# indices into x
+IN, IT, IP, IW, IV, IDT, IDP, IETA, IDV, IA, IBN = range(N_STATE)
+# indices into u
+U_MODE, U_SP, U_CMD, U_LOAD, U_BLEED, U_STARTER, U_TIN, U_PAMB = range(8)
+P_STD = 101.325  # kPa, ISA sea level
+
+
+@dataclass
+class ModelParams:
+    """Coefficients of the schedules and lags (see the module docstring). Units in diagnosis.toml."""
+
+    n_ref: float = 50500.0
+    nr_min: float = 0.05
+    tau_n: float = 0.8
+    tau_t: float = 1.5
+    tau_p: float = 0.3
+    tau_w: float = 0.2
+    tau_v: float = 0.3
+    w0: float = 0.0
+    w1: float = 1.6
+    e0: float = 20.0
+    e1: float = 3.5
+    p0: float = 5.0
+    p1: float = 20.0
+    p2: float = 330.0
+    v0: float = 0.3
+    v2: float = 3.0
+
+    @classmethod
+    def from_config(cls, table: dict) -> "ModelParams":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: float(v) for k, v in table.items() if k in names})
+
+    def as_dict(self) -> dict[str, float]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class ApuModel:
+    """f, h and their Jacobians for one parameter set. Pure functions of (x, u, dt); no state."""
+
+    def __init__(self, params: ModelParams | None = None):
+        self.p = params or ModelParams()
+        self.H = np.zeros((N_MEAS, N_STATE))
+        self.H[0, IN] = 1.0
+        self.H[0, IBN] = 1.0
+        self.H[1, IT] = 1.0
+        self.H[2, IP] = 1.0
+        self.H[3, IW] = 1.0
+        self.H[4, IV] = 1.0
+
+    # -- pieces shared by f and F -------------------------------------------------------------
+    def _nr(self, n: float) -> tuple[float, float]:
+        """Nr = max(N/n_ref, nr_min) and dNr/dN."""
+        p = self.p
+        nr = n / p.n_ref
+        if nr > p.nr_min:
+            return nr, 1.0 / p.n_ref
+        return p.nr_min, 0.0
+
+    def schedules(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Steady-state targets s(x, u) of the five physical states (N, T, P, W, V)."""
+        p = self.p
+        nr, _ = self._nr(x[IN])
+        pr = u[U_PAMB] / P_STD
+        q = x[IW] / (nr * pr)
+        return np.array([
+            u[U_SP] * (1.0 - x[IA]),
+            u[U_TIN] + p.e0 + p.e1 * q + x[IDT],
+            p.p0 + p.p1 * nr + p.p2 * nr * nr + x[IDP],
+            (1.0 + x[IETA]) * (p.w0 + p.w1 * u[U_CMD]),
+            p.v0 + p.v2 * nr * nr + x[IDV],
+        ])
+
+    def decays(self, dt: float) -> np.ndarray:
+        p = self.p
+        return np.exp(-dt / np.array([p.tau_n, p.tau_t, p.tau_p, p.tau_w, p.tau_v]))
+
+    # -- f and F ------------------------------------------------------------------------------
+    def f(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """x_{k+1} = f(x_k, u_k, dt): exact lag discretisation, health parameters held."""
+        out = x.copy()
+        s = self.schedules(x, u)
+        e = self.decays(dt)
+        out[:5] = s + (x[:5] - s) * e
+        return out
+
+    def jacobian_f(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """F = df/dx at (x, u, dt).
+
+        With x_j' = s_j + (x_j - s_j) e_j:  dx_j'/dx_i = (1 - e_j) ds_j/dx_i + e_j [i == j].
+        """
+        F = np.eye(N_STATE)
+        self.fill_jacobian_f(F, x, u, dt)
+        return F
+
+    def fill_jacobian_f(self, F: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float) -> None:
+        """Write F into a preallocated (n, n) array whose health block is already identity and
+        whose other entries are only the ones written here (see ekf.py)."""
+        p = self.p
+        nr, dnr = self._nr(x[IN])
+        pr = u[U_PAMB] / P_STD
+        en = math.exp(-dt / p.tau_n)
+        et = math.exp(-dt / p.tau_t)
+        ep = math.exp(-dt / p.tau_p)
+        ew = math.exp(-dt / p.tau_w)
+        ev = math.exp(-dt / p.tau_v)
+        gn, gt, gp, gw, gv = 1.0 - en, 1.0 - et, 1.0 - ep, 1.0 - ew, 1.0 - ev
+        # N row: s_N = N_sp (1 - a)
+        F[IN, IN] = en
+        F[IN, IA] = -gn * u[U_SP]
+        # T row: s_T = T_in + e0 + e1 W / (Nr pr) + dT
+        F[IT, IT] = et
+        F[IT, IW] = gt * p.e1 / (nr * pr)
+        F[IT, IN] = -gt * p.e1 * x[IW] * dnr / (nr * nr * pr)
+        F[IT, IDT] = gt
+        # P row: s_P = p0 + p1 Nr + p2 Nr^2 + dP
+        F[IP, IP] = ep
+        F[IP, IN] = gp * (p.p1 + 2.0 * p.p2 * nr) * dnr
+        F[IP, IDP] = gp
+        # W row: s_W = (1 + eta)(w0 + w1 cmd)
+        F[IW, IW] = ew
+        F[IW, IETA] = gw * (p.w0 + p.w1 * u[U_CMD])
+        # V row: s_V = v0 + v2 Nr^2 + dV
+        F[IV, IV] = ev
+        F[IV, IN] = gv * 2.0 * p.v2 * nr * dnr
+        F[IV, IDV] = gv
+
+    # -- h and H ------------------------------------------------------------------------------
+    def h(self, x: np.ndarray) -> np.ndarray:
+        """y = h(x) = [N + bN, T, P, W, V]."""
+        return self.H @ x
+
+    def jacobian_h(self, x: np.ndarray) -> np.ndarray:
+        """H = dh/dx (constant: h is linear in x)."""
+        return self.H
+
+    # -- helpers ------------------------------------------------------------------------------
+    def steady_state(self, u: np.ndarray, health: np.ndarray | None = None) -> np.ndarray:
+        """The fixed point x = f(x, u, dt) for inputs u (found by iterating the schedules)."""
+        x = np.zeros(N_STATE)
+        if health is not None:
+            x[HEALTH] = health
+        for _ in range(50):
+            x[:5] = self.schedules(x, u)
+        return x
