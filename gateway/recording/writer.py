@@ -166,7 +166,7 @@ class McapLog:
             if dbc_bytes is not None:
                 self._writer.add_attachment(create_time=dbc_mtime, log_time=now, name=DBC_ATTACHMENT,
                                             media_type=DBC_MEDIA_TYPE, data=dbc_bytes)
-            info = {"command": shlex.join(sys.argv), **versions()}
+            info = {"command": shlex.join(sys.argv), "command_line": shlex.join(sys.argv), **versions()}
             for k, v in (metadata or {}).items():
                 info[str(k)] = v if isinstance(v, str) else dumps(v).decode()
             self._writer.add_metadata("apugw", info)
