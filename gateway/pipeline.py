@@ -33,6 +33,7 @@ from gateway.codec.e2e import CounterMonitor
 from gateway.codec.encode import GatewayEncoder
 from gateway.contract import ECU_MESSAGES, HYPOTHESES, INPUT_NAMES, MEASURED_NAMES, MODES
 from gateway.diagnosis import Diagnoser
+from gateway.estimation.model import STATE_NAMES
 from gateway.faults import FaultCatalogue
 from gateway.faults import dm1 as dm1_codec
 from gateway.recording import schemas
@@ -84,6 +85,7 @@ class Stats:
     dropped: int = 0          # frames the bus/kernel reports lost before we saw them
     log_errors: int = 0
     vectors: int = 0
+    decoded: int = 0          # frames whose values reached the assembler
     errors: Counter = field(default_factory=Counter)
     per_message: Counter = field(default_factory=Counter)
 
@@ -133,13 +135,16 @@ class Pipeline:
         self.log_state = "OK"
         self._stats_prev_t = None
         self._stats_prev_counts: Counter = Counter()
+        # callables (vector, step) run after each diagnosis step: the evaluation's baselines see
+        # exactly the vectors the method sees
+        self.observers: list = []
         self._register_channels()
 
     # -- setup --------------------------------------------------------------------------------
     def _register_channels(self) -> None:
         s = self.sink
         s.add_channel("/apu/measurement", schemas.measurement(self.db))
-        s.add_channel("/apu/estimate", schemas.estimate(list(self.diagnoser.state_names)))
+        s.add_channel("/apu/estimate", schemas.estimate(list(STATE_NAMES)))
         s.add_channel("/apu/innovation", schemas.innovation(list(MEASURED_NAMES)))
         s.add_channel("/apu/posterior", schemas.posterior(list(HYPOTHESES)))
         s.add_channel("/apu/health", schemas.health())
@@ -192,6 +197,7 @@ class Pipeline:
                     return self._schedule(self.now)
         for kind in frame.invalid.values():
             st.errors[kind] += 1
+        st.decoded += 1
         if frame.name in self.ecu_names:
             self.last_good[frame.name] = t
         out = []
@@ -239,6 +245,8 @@ class Pipeline:
         self.sink.json("/apu/measurement", m.t, self._measurement_record(m))
         step = self.diagnoser.step(m)
         self.last_step = step
+        for observe in self.observers:
+            observe(m, step)
         if st.vectors % self.estimator_every_n == 0:
             self._log_estimator(step)
         out: list[can.Message] = []
@@ -323,9 +331,19 @@ class Pipeline:
         return self._emit([f])
 
     def _send_dm1(self, t: float) -> list[can.Message]:
+        """DM1 with the latched codes: one frame for up to one DTC, J1939-21 BAM for more."""
         self.next_due["dm1"] = t + self.periods["dm1"]
-        occurrences = self.diagnoser.occurrence_counts() if hasattr(self.diagnoser, "occurrence_counts") else {}
-        frames = dm1_codec.dm1_frames(self.db, self.catalogue, self.dm1_codes, occurrences, t)
+        occurrences = self.diagnoser.alarms.occurrences
+        dtcs, lamps = [], set()
+        for fault in self.dm1_codes:
+            e = self.catalogue[fault]
+            if e.spn is None:
+                continue
+            dtcs.append(dm1_codec.Dtc(e.spn, e.fmi, occurrences.get(fault, 1)))
+            if e.lamp:
+                lamps.add(e.lamp)
+        frames = [can.Message(timestamp=t, arbitration_id=fid, is_extended_id=True, data=data, is_rx=False)
+                  for fid, data in dm1_codec.dm1_frames(dtcs, lamps)]
         return self._emit(frames)
 
     def _schedule(self, t: float) -> list[can.Message]:
@@ -374,7 +392,7 @@ class Pipeline:
         st = self.stats
         return {"t": t, "frames_rx": st.frames_rx, "frames_tx": st.frames_tx, "rates_fps": rates or {},
                 "errors": dict(st.errors), "unknown_ids": st.unknown_ids, "clashes": st.clashes,
-                "dropped": st.dropped, "log_errors": st.log_errors, "vectors": st.vectors,
+                "dropped": st.dropped, "log_errors": st.log_errors, "vectors": st.vectors, "decoded": st.decoded,
                 "tx_errors": st.tx_errors}
 
     def finish(self) -> None:

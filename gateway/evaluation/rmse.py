@@ -1,0 +1,62 @@
+"""RMSE of the raw measurement and of the EKF estimate against the simulator's truth (Table 1)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+TABLE1 = ("rotor_speed", "egt", "oil_pressure")
+
+
+def _series(records: list[dict], key_path: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    t, v = [], []
+    for r in records:
+        x = r
+        for k in key_path:
+            x = x.get(k) if isinstance(x, dict) else None
+            if x is None:
+                break
+        if x is None:
+            continue
+        t.append(r["t"])
+        v.append(x)
+    return np.asarray(t, float), np.asarray(v, float)
+
+
+def truth_at(truth: list[dict], name: str, times: np.ndarray) -> np.ndarray:
+    """Truth of `name` at `times`, linearly interpolated (truth is sampled at the plant's output rate)."""
+    tt, tv = _series(truth, (name,))
+    if len(tt) == 0:
+        return np.full(len(times), np.nan)
+    return np.interp(times, tt, tv, left=np.nan, right=np.nan)
+
+
+def rmse_table(measurements: list[dict], estimates: list[dict], truth: list[dict],
+               names=TABLE1, t_from: float | None = None) -> dict:
+    """{name: {"raw": rmse, "ekf": rmse, "reduction_pct": %, "n": samples}}.
+
+    raw  = sqrt(mean((y_k - x_true(t_k))^2)) over the measurement vectors where y is valid,
+    ekf  = sqrt(mean((x_hat_k - x_true(t_k))^2)) over the same vectors' estimates,
+    reduction_pct = 100 (1 - ekf / raw).
+    """
+    out = {}
+    for n in names:
+        tm, ym = _series(measurements, (n,))
+        te, xe = _series(estimates, ("state", n))
+        if t_from is not None:
+            km, ke = tm >= t_from, te >= t_from
+            tm, ym, te, xe = tm[km], ym[km], te[ke], xe[ke]
+        common = np.intersect1d(np.round(tm, 6), np.round(te, 6))
+        km = np.isin(np.round(tm, 6), common)
+        ke = np.isin(np.round(te, 6), common)
+        tr_m = truth_at(truth, n, tm[km])
+        tr_e = truth_at(truth, n, te[ke])
+        em = ym[km] - tr_m
+        ee = xe[ke] - tr_e
+        em, ee = em[~np.isnan(em)], ee[~np.isnan(ee)]
+        raw = float(math.sqrt(np.mean(em ** 2))) if len(em) else float("nan")
+        ekf = float(math.sqrt(np.mean(ee ** 2))) if len(ee) else float("nan")
+        out[n] = {"raw": raw, "ekf": ekf, "reduction_pct": 100.0 * (1.0 - ekf / raw) if raw > 0 else float("nan"),
+                  "n": int(len(em))}
+    return out

@@ -1,0 +1,184 @@
+"""The paper's experiment: draw test cycles, run each through the CAN path and the gateway, score them.
+
+Each cycle is a fresh bench-ECU scenario (its own seed, unit-to-unit spread, operating profile and,
+for a faulty cycle, fault type, onset and magnitude in the incipient ranges). Its frames are
+DBC-encoded by the simulated ECU, decoded and diagnosed by the same `gateway.pipeline.Pipeline`
+that runs live; the baselines observe the same measurement vectors. Nothing of the simulator's
+floats reaches the estimator except through the frames.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from gateway.contract import FAULTS, HYPOTHESES
+from gateway.evaluation.metrics import CycleOutcome
+
+FAULT_IDX = [i for i, h in enumerate(HYPOTHESES) if h != "healthy"]
+
+
+@dataclass
+class Protocol:
+    cycles: int = 120
+    faulty: int = 40
+    seed: int = 2026
+    beta: float = 0.95
+    mismatch: float = 0.03
+    noise_scale: float = 1.0
+    drop_rate: float = 0.0
+    jitter_ms: float = 0.0
+    duration_s: float = 150.0
+    via_bus: bool = False
+
+
+@dataclass
+class CycleSpec:
+    index: int
+    seed: int
+    fault: str | None
+
+
+def draw_cycles(p: Protocol) -> list[CycleSpec]:
+    """Faulty cycles spread evenly over the fault types, then healthy ones, shuffled; one seed each."""
+    if not 0 <= p.faulty <= p.cycles:
+        raise ValueError(f"--faulty {p.faulty} must be between 0 and --cycles {p.cycles}")
+    rng = np.random.default_rng(p.seed)
+    faults = [FAULTS[i % len(FAULTS)] for i in range(p.faulty)] + [None] * (p.cycles - p.faulty)
+    order = rng.permutation(len(faults))
+    seeds = rng.integers(0, 2**31 - 1, size=len(faults))
+    return [CycleSpec(i, int(seeds[i]), faults[order[i]]) for i in range(len(faults))]
+
+
+class ScoreTracker:
+    """Max score, first crossing of beta at/after onset (with the fault named then), alarm episodes."""
+
+    def __init__(self, beta: float, onset_s: float | None, clear: float = 0.5):
+        self.beta, self.onset, self.clear = beta, onset_s, clear
+        self.score = 0.0
+        self.detected_t = None
+        self.isolated = None
+        self.first_cross_isolated = None
+        self.alarms = 0
+        self._above = False
+
+    def update(self, t: float, score: float, named: str | None) -> None:
+        if not math.isfinite(score):
+            return
+        if score > self.score:
+            self.score = score
+        if score >= self.beta:
+            if not self._above:
+                self.alarms += 1
+                self._above = True
+                if self.first_cross_isolated is None:
+                    self.first_cross_isolated = named
+            if self.detected_t is None and (self.onset is None or t >= self.onset):
+                self.detected_t = t
+                self.isolated = named
+        elif score < self.clear:
+            self._above = False
+
+    def outcome(self, truth: str, hours: float) -> CycleOutcome:
+        iso = self.isolated if self.isolated is not None else self.first_cross_isolated
+        return CycleOutcome(truth=truth, score=self.score, detected_t=self.detected_t, isolated=iso,
+                            onset_s=self.onset, alarms=self.alarms, hours=hours)
+
+
+def _method_score(step) -> tuple[float, str]:
+    p = step.posterior
+    k = max(FAULT_IDX, key=lambda i: p[i])
+    return float(p[k]), HYPOTHESES[k]
+
+
+def _baseline_score(out) -> tuple[float, str | None]:
+    post = getattr(out, "posterior", None)
+    if post is not None and getattr(out, "score", None) is None:
+        k = max(FAULT_IDX, key=lambda i: post[i])
+        return float(post[k]), HYPOTHESES[k]
+    named = getattr(out, "isolated", None) or getattr(out, "decision", None)
+    if named in ("healthy", "none"):
+        named = None
+    return float(out.score), named
+
+
+def make_baselines(cfg) -> dict:
+    from gateway.diagnosis import baselines as b
+    return {name: cls(cfg) for name, cls in b.BASELINES.items()}
+
+
+def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> dict:
+    """One cycle through the CAN path and the gateway. Returns plain data (picklable)."""
+    from gateway.contract import load_database
+    from gateway.evaluation.rmse import rmse_table
+    from gateway.pipeline import CollectingSink, Pipeline
+    from sim.scenario import iter_scenario, random_scenario
+
+    db = load_database()
+    sc = random_scenario(spec.seed, fault=spec.fault, duration_s=p.duration_s, mismatch=p.mismatch,
+                         noise_scale=p.noise_scale, drop_rate=p.drop_rate, jitter_ms=p.jitter_ms)
+    topics = {"/apu/measurement", "/apu/estimate"} | ({"/apu/posterior"} if traces else set())
+    sink = CollectingSink(keep_frames=False, topics=topics)
+    pipe = Pipeline(db, cfg, sink, ts_source="recorded")
+    onset = sc.onset_s if spec.fault else None
+    trackers = {"method": ScoreTracker(p.beta, onset)}
+    baselines = make_baselines(cfg)
+    for name in baselines:
+        trackers[name] = ScoreTracker(p.beta, onset)
+
+    def observe(m, step):
+        s, named = _method_score(step)
+        trackers["method"].update(m.t, s, named)
+        for name, bl in baselines.items():
+            out = bl.step(m, step)
+            s, named = _baseline_score(out)
+            trackers[name].update(m.t, s, named)
+
+    pipe.observers.append(observe)
+    truth = []
+    labels = {}
+    frames = 0
+    bus_pair = None
+    if p.via_bus:
+        import can
+        ch = f"apugw-eval-{os.getpid()}-{spec.index}"
+        bus_pair = (can.Bus(interface="virtual", channel=ch, preserve_timestamps=True),
+                    can.Bus(interface="virtual", channel=ch, preserve_timestamps=True))
+    try:
+        for kind, item in iter_scenario(sc):
+            if kind == "frame":
+                frames += 1
+                if bus_pair is not None:
+                    bus_pair[0].send(item)
+                    item = bus_pair[1].recv(0)
+                pipe.on_frame(item)
+            elif kind == "truth":
+                truth.append(item)
+            elif kind == "labels":
+                labels = item
+    finally:
+        if bus_pair is not None:
+            for b in bus_pair:
+                b.shutdown()
+    pipe.finish()
+    meas = sink.records.get("/apu/measurement", [])
+    est = sink.records.get("/apu/estimate", [])
+    table = rmse_table(meas, est, truth)
+    hours = p.duration_s / 3600.0
+    truth_name = spec.fault or "healthy"
+    out = {
+        "spec": asdict(spec),
+        "labels": labels,
+        "outcomes": {k: asdict(tr.outcome(truth_name, hours)) for k, tr in trackers.items()},
+        "rmse": {k: {"sse": v["raw"] ** 2 * v["n"] if v["n"] else 0.0,
+                     "sse_ekf": v["ekf"] ** 2 * v["n"] if v["n"] else 0.0, "n": v["n"]} for k, v in table.items()},
+        "frames": {"sent": frames, "received": pipe.stats.frames_rx, "decoded": pipe.stats.decoded,
+                   "errors": pipe.stats.error_total()},
+    }
+    if traces:
+        out["traces"] = {"measurement": meas, "estimate": est, "truth": truth,
+                         "posterior": sink.records.get("/apu/posterior", [])}
+    return out
