@@ -337,3 +337,17 @@ def test_io_error_mid_run_simulated(tmp_path):
     _fill_until_error(log, 5000)
     assert log.failed and log.log_errors > 100 and "Input/output error" in log.error
     log.close()
+
+
+def test_fast_path_is_active_and_statistics_match(full_log, tmp_path):
+    log = McapLog(tmp_path / "f.mcap")
+    assert log._fast is not None  # the Writer's chunk builder was replaced (else frame() uses add_message)
+    log.close()
+    path, written = full_log
+    with open(path, "rb") as f:
+        s = make_reader(f).get_summary()
+    by_topic = {s.channels[cid].topic: n for cid, n in s.statistics.channel_message_counts.items()}
+    assert by_topic["/can/frames"] == len(written["frames"])
+    for topic, objs in written["objs"].items():
+        assert by_topic[topic] == len(objs)
+    assert s.statistics.message_start_time == int(written["frames"][0][0].timestamp * 1e9)

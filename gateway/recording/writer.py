@@ -27,6 +27,7 @@ import json as _json
 import math
 import os
 import shlex
+import struct
 import sys
 import threading
 import time
@@ -35,6 +36,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import can
+from mcap._chunk_builder import ChunkBuilder
+from mcap.data_stream import RecordBuilder
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from gateway import __version__
@@ -102,6 +106,113 @@ def dumps(obj: Any) -> bytes:
     return s.encode()
 
 
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode, length, channel id, sequence, log/publish time
+
+
+class _FastChunkBuilder(ChunkBuilder):
+    """The mcap Writer's chunk builder, with a fast path for messages that are already encoded.
+
+    ``add_raw`` packs a Message record with one struct call into a bytearray and keeps the
+    message index; the Writer still finalises, compresses, indexes and summarises the chunks
+    (its statistics are brought up to date when each chunk ends). Same interface as
+    mcap._chunk_builder.ChunkBuilder, so the Writer's own add_message keeps working.
+    """
+
+    def __init__(self, statistics) -> None:
+        super().__init__()
+        self._buf = bytearray()
+        self._stats = statistics
+        self._raw_counts: dict[int, int] = {}
+
+    @property
+    def count(self) -> int:
+        return len(self._buf)
+
+    def _append_record(self, record) -> None:
+        rb = RecordBuilder()
+        record.write(rb)
+        self._buf += rb.end()
+
+    def add_channel(self, channel) -> None:
+        self._append_record(channel)
+
+    def add_schema(self, schema) -> None:
+        self._append_record(schema)
+
+    def add_message(self, message) -> None:  # the Writer's path (statistics kept by the Writer)
+        self._index(message.channel_id, message.log_time)
+        self._append_record(message)
+
+    def _index(self, channel_id: int, log_time: int) -> None:
+        if self.num_messages == 0:
+            self.message_start_time = self.message_end_time = log_time
+        elif log_time < self.message_start_time:
+            self.message_start_time = log_time
+        elif log_time > self.message_end_time:
+            self.message_end_time = log_time
+        idx = self.message_indices.get(channel_id)
+        if idx is None:
+            idx = self.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        idx.records.append((log_time, len(self._buf)))
+        self.num_messages += 1
+
+    def add_raw(self, channel_id: int, log_time: int, data: bytes) -> int:
+        """Append one Message record; returns the chunk's size in bytes."""
+        buf = self._buf
+        if self.num_messages == 0:
+            self.message_start_time = self.message_end_time = log_time
+        elif log_time < self.message_start_time:
+            self.message_start_time = log_time
+        elif log_time > self.message_end_time:
+            self.message_end_time = log_time
+        idx = self.message_indices.get(channel_id)
+        if idx is None:
+            idx = self.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        idx.records.append((log_time, len(buf)))
+        self.num_messages += 1
+        rc = self._raw_counts
+        rc[channel_id] = rc.get(channel_id, 0) + 1
+        buf += _MSG_HEAD.pack(5, 22 + len(data), channel_id, 0, log_time, log_time)
+        buf += data
+        return len(buf)
+
+    def end(self) -> bytes:
+        if self._raw_counts:
+            st = self._stats
+            n = sum(self._raw_counts.values())
+            if st.message_count == 0:
+                st.message_start_time, st.message_end_time = self.message_start_time, self.message_end_time
+            else:
+                st.message_start_time = min(st.message_start_time, self.message_start_time)
+                st.message_end_time = max(st.message_end_time, self.message_end_time)
+            st.message_count += n
+            for cid, c in self._raw_counts.items():
+                st.channel_message_counts[cid] += c
+            self._raw_counts = {}
+        data = bytes(self._buf)
+        self._buf = bytearray()
+        return data
+
+    def reset(self) -> None:
+        self.message_end_time = 0
+        self.message_indices = {}
+        self.message_start_time = 0
+        self._buf = bytearray()
+        self._raw_counts = {}
+        self.num_messages = 0
+
+
+def _install_fast_builder(writer: Writer) -> "_FastChunkBuilder | None":
+    """Put a _FastChunkBuilder into the Writer (None if this mcap version is laid out differently)."""
+    stats = getattr(writer, "_Writer__statistics", None)
+    old = getattr(writer, "_Writer__chunk_builder", None)
+    if stats is None or not isinstance(old, ChunkBuilder) or old.num_messages or old.count:
+        return None
+    fast = _FastChunkBuilder(stats)
+    writer._Writer__chunk_builder = fast  # type: ignore[attr-defined]
+    return fast
+
+
 class McapLog:
     """An MCAP recording of a gateway run.  Also a context manager.
 
@@ -161,6 +272,8 @@ class McapLog:
             raise UsageError(f"compression {compression!r}: use zstd, lz4 or none")
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
+            self._chunk_size = chunk_size
+            self._fast = _install_fast_builder(self._writer)
             self._writer.start(profile=PROFILE, library=LIBRARY)
             now = time.time_ns()
             if dbc_bytes is not None:
@@ -239,7 +352,11 @@ class McapLog:
         with self._lock:
             self._busy = True
             try:
-                self._writer.add_message(self._frames_id, ns, payload, ns)
+                if self._fast is not None:
+                    if self._fast.add_raw(self._frames_id, ns, payload) > self._chunk_size:
+                        self._flush(ns)
+                else:
+                    self._writer.add_message(self._frames_id, ns, payload, ns)
                 self.frames_written += 1
                 last = self._last_flush_ns
                 if last is None:
@@ -285,7 +402,11 @@ class McapLog:
         with self._lock:
             self._busy = True
             try:
-                self._writer.add_message(cid, ns, payload, ns)
+                if self._fast is not None:
+                    if self._fast.add_raw(cid, ns, payload) > self._chunk_size:
+                        self._flush(ns)
+                else:
+                    self._writer.add_message(cid, ns, payload, ns)
                 self.messages_written += 1
                 last = self._last_flush_ns
                 if last is None:
