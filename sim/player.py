@@ -373,11 +373,12 @@ def play(path: str | Path, open_bus: Callable[[str | None], can.BusABC], selecti
                 bus = buses.get(dst)
                 if bus is None:
                     bus = buses[dst] = open_bus(dst)
+                frame = outgoing(msg, dst)   # all work before the wait, only send() after it
                 if pacer is None:
                     pacer = pacer_factory()  # the clock starts at the first frame, buses open
                 due = pacer.wait_until(off)
                 try:
-                    bus.send(outgoing(msg, dst))
+                    bus.send(frame)
                 except can.CanError as exc:
                     res.send_errors += 1
                     if on_send_error is not None:
