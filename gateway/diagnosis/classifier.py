@@ -146,7 +146,8 @@ class RecursiveClassifier:
         self.loglik = ll
         pred = self.MT @ self.posterior
         np.maximum(pred, self.floor, out=pred)   # keeps log finite; far below any decision level
-        a = self.kappa * ll + np.log(pred)
+        with np.errstate(divide="ignore"):      # floor = 0 (literal eq. 10) may give log(0) = -inf
+            a = self.kappa * ll + np.log(pred)
         m = a.max()
         a -= m + math.log(np.exp(a - m).sum())
         self.log_posterior = a

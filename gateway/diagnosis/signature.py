@@ -26,7 +26,8 @@ What is done instead:
    the healthy posterior is below freeze_below_healthy (a fault being detected is never
    learned as normal). A fault that starts mid-run is a change over a ramp of seconds:
    fast against tau_ref_s, so it shows in s_k at full size and stays there.
-   accel_deficit has reference 0 (it is only estimated during the start, where a hung
+   For the first warmup_s after the first measurement the reference is theta itself (the
+   filter converges from its first sample there). accel_deficit has reference 0 (it is only estimated during the start, where a hung
    start is the fault itself).
 
 3. Data quality is a separate observation: a channel whose raw value repeats exactly for
@@ -53,13 +54,15 @@ class SignatureTracker:
 
     def __init__(self, scale: np.ndarray, tau_ref_s: float, tau_ref_transient_s: float,
                  transient_hold_s: float, setpoint_step_rpm: float, load_step_kw: float,
-                 bleed_step_pct: float, freeze_below_healthy: float):
+                 bleed_step_pct: float, freeze_below_healthy: float, warmup_s: float = 5.0):
         self.scale = np.asarray(scale, float)
         self.tau_ref_s = tau_ref_s
         self.tau_ref_transient_s = tau_ref_transient_s
         self.transient_hold_s = transient_hold_s
         self.steps = np.array([setpoint_step_rpm, load_step_kw, bleed_step_pct])
         self.freeze_below_healthy = freeze_below_healthy
+        self.warmup_s = warmup_s
+        self._t0: float | None = None
         self.reference: np.ndarray | None = None
         self.signature = np.zeros(len(SIGNATURE_NAMES))
         self._u_last: np.ndarray | None = None
@@ -80,7 +83,10 @@ class SignatureTracker:
         self.transient = t < self._transient_until or mode not in STEADY_MODES
         if self.reference is None:
             self.reference = theta.copy()
-        if p_healthy >= self.freeze_below_healthy:
+            self._t0 = t
+        if t - self._t0 < self.warmup_s:
+            self.reference[:] = theta          # the filter is still converging from its first sample
+        elif p_healthy >= self.freeze_below_healthy:
             tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
             self.reference += (theta - self.reference) * (1.0 - math.exp(-dt / tau))
         self.reference[I_ACCEL] = 0.0

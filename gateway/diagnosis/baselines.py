@@ -1,0 +1,174 @@
+"""Baselines behind the Diagnoser's step interface, for the evaluation to run side by side.
+
+Each has `step(m: MeasurementVector) -> BaselineStep(t, score, decision, posterior)`:
+`score` is a per-step number (higher = more faulty) for a ROC over its threshold,
+`decision` is "healthy" or a fault name at the configured threshold.
+
+ThresholdBaseline     fixed thresholds on raw measurements (the paper's "traditional"): each
+                      channel against its nominal value for the current inputs (the healthy
+                      model's steady state), single sample, no filtering:
+                      score = max_i |y_i - s_i(u)| / sigma_i, fault when score > threshold_sigma
+LiteralBayesBaseline  the paper's eq. 10 read literally, P(F_i | r_1:k) ∝ p(r_k | F_i) P(F_i | r_1:k-1),
+                      multiplied out in probabilities (no transition model, no tempering), on the same
+                      signatures and likelihoods as the Diagnoser; score = 1 - P(healthy)
+CusumBaseline         two-sided CUSUM per channel on the normalised innovations of a healthy-model EKF
+                      (health parameters frozen): g+ = max(0, g+ + z - k), g- = max(0, g- - z - k);
+                      score = max over channels and sides, fault when score > h
+NisChi2Baseline       chi-square test on the NIS of that filter summed over a sliding window of W steps:
+                      score = Wilson-Hilferty z of sum NIS ~ chi2(sum dof), fault when z > z_alpha
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway.contract import HYPOTHESES, MEASURED_NAMES
+from gateway.diagnosis.diagnoser import Diagnoser, build_ekf
+from gateway.diagnosis.signature import START_MODES
+from gateway.estimation.model import HEALTH, ApuModel, ModelParams
+from gateway.records import MeasurementVector
+
+
+@dataclass
+class BaselineStep:
+    t: float
+    score: float
+    decision: str
+    posterior: np.ndarray | None = None
+
+
+def _bconf(config: dict) -> dict:
+    return config.get("baselines", {})
+
+
+class ThresholdBaseline:
+    name = "threshold"
+
+    def __init__(self, config: dict):
+        bc = _bconf(config)
+        self.threshold = float(bc.get("threshold_sigma", 4.0))
+        self.model = ApuModel(ModelParams.from_config(config["model"]))
+        self.sigma = np.asarray(config["ekf"]["r_sigma"], float)
+        self.u = np.asarray(config["ekf"]["u_default"], float).copy()
+
+    def step(self, m: MeasurementVector) -> BaselineStep:
+        uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
+        self.u[uv] = np.asarray(m.u, float)[uv]
+        if self.u[0] in START_MODES or self.u[0] == 0.0:
+            return BaselineStep(m.t, 0.0, "healthy")          # fixed limits apply in steady running
+        nominal = self.model.steady_state(self.u)[:5]
+        z = np.abs(np.asarray(m.y, float) - nominal) / self.sigma
+        z = np.where(np.asarray(m.valid, bool) & np.isfinite(z), z, 0.0)
+        i = int(np.argmax(z))
+        score = float(z[i])
+        decision = _CHANNEL_FAULT[MEASURED_NAMES[i]] if score > self.threshold else "healthy"
+        return BaselineStep(m.t, score, decision)
+
+
+_CHANNEL_FAULT = {"rotor_speed": "hung_start", "egt": "egt_overtemp", "oil_pressure": "oil_pressure_drop",
+                  "fuel_flow": "fuel_flow_anomaly", "vibration": "high_vibration"}
+
+
+class LiteralBayesBaseline:
+    """Eq. 10 with probabilities multiplied step by step (underflows to exactly 0: saturation)."""
+
+    name = "literal_bayes"
+
+    def __init__(self, config: dict):
+        self.diag = Diagnoser(config)                 # EKF + signatures shared in design, not in state
+        self.beta = float(config["classifier"]["beta"])
+        self.posterior = self.diag.classifier.prior.copy()
+
+    def update(self, s: np.ndarray) -> np.ndarray:
+        """pi_k = p(s_k | F) pi_{k-1} / sum(...) in plain probabilities."""
+        like = np.exp(self.diag.classifier.lik.loglik(s))
+        p = like * self.posterior
+        total = p.sum()
+        self.posterior = p / total if total > 0 and np.isfinite(total) else self.posterior
+        return self.posterior
+
+    def step(self, m: MeasurementVector) -> BaselineStep:
+        d = self.diag.step(m)
+        post = self.update(d.signature)
+        score = float(1.0 - post[0])
+        decision = HYPOTHESES[1 + int(np.argmax(post[1:]))] if score >= self.beta else "healthy"
+        return BaselineStep(m.t, score, decision, post.copy())
+
+
+class _HealthyModelFilter:
+    """EKF with the health parameters frozen at 0 (the healthy model): residuals keep a fault."""
+
+    def __init__(self, config: dict):
+        self.ekf = build_ekf(config)
+        q = self.ekf.q_density.copy()
+        q[HEALTH] = 0.0
+        self.ekf.q_density = q
+        P = self.ekf.P
+        P[HEALTH, :] = 0.0
+        P[:, HEALTH] = 0.0
+        self.u = np.asarray(config["ekf"]["u_default"], float).copy()
+        self.init = np.zeros(5, bool)
+
+    def step(self, m: MeasurementVector):
+        uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
+        self.u[uv] = np.asarray(m.u, float)[uv]
+        y = np.asarray(m.y, float)
+        valid = np.asarray(m.valid, bool) & np.isfinite(y)
+        new = valid & ~self.init
+        self.ekf.x[:5][new] = y[new]
+        self.init |= new
+        self.ekf.step(m.t, y, valid, self.u)
+        return self.ekf
+
+
+class CusumBaseline:
+    name = "cusum"
+
+    def __init__(self, config: dict):
+        bc = _bconf(config)
+        self.k = float(bc.get("cusum_k", 0.5))
+        self.h = float(bc.get("cusum_h", 8.0))
+        self.f = _HealthyModelFilter(config)
+        self.gp = np.zeros(5)
+        self.gm = np.zeros(5)
+
+    def step(self, m: MeasurementVector) -> BaselineStep:
+        ekf = self.f.step(m)
+        z = np.nan_to_num(ekf.normalized, nan=0.0)
+        z = np.clip(z, -10.0, 10.0)
+        self.gp = np.maximum(0.0, self.gp + z - self.k)
+        self.gm = np.maximum(0.0, self.gm - z - self.k)
+        g = np.maximum(self.gp, self.gm)
+        i = int(np.argmax(g))
+        score = float(g[i])
+        decision = _CHANNEL_FAULT[MEASURED_NAMES[i]] if score > self.h else "healthy"
+        return BaselineStep(m.t, score, decision)
+
+
+class NisChi2Baseline:
+    name = "nis_chi2"
+
+    def __init__(self, config: dict):
+        bc = _bconf(config)
+        self.window = int(bc.get("nis_window", 50))
+        self.z_alpha = float(bc.get("nis_z_alpha", 3.09))   # one-sided 0.999
+        self.f = _HealthyModelFilter(config)
+        self.buf: deque = deque(maxlen=self.window)
+
+    def step(self, m: MeasurementVector) -> BaselineStep:
+        ekf = self.f.step(m)
+        self.buf.append((ekf.nis, ekf.dof))
+        s = sum(b[0] for b in self.buf)
+        k = sum(b[1] for b in self.buf)
+        if k == 0:
+            return BaselineStep(m.t, 0.0, "healthy")
+        # Wilson-Hilferty: (X/k)^(1/3) ~ N(1 - 2/(9k), 2/(9k))
+        z = ((s / k) ** (1.0 / 3.0) - (1.0 - 2.0 / (9.0 * k))) / math.sqrt(2.0 / (9.0 * k))
+        return BaselineStep(m.t, float(z), "unknown" if z > self.z_alpha else "healthy")
+
+
+BASELINES = {c.name: c for c in (ThresholdBaseline, LiteralBayesBaseline, CusumBaseline, NisChi2Baseline)}

@@ -1,0 +1,112 @@
+"""The Diagnoser end to end on synthetic measurement vectors from the gateway's own model."""
+
+import numpy as np
+import pytest
+
+from gateway.config import load_config
+from gateway.contract import HEALTH_STATES, HYPOTHESES
+from gateway.diagnosis import Diagnoser
+from gateway.diagnosis.alarms import AlarmLatch
+from gateway.diagnosis.baselines import BASELINES
+from gateway.estimation.model import ApuModel, ModelParams
+from gateway.records import MeasurementVector
+
+SIG = np.array([820.0, 12.4, 18.7, 1.5, 0.25])
+
+
+def _u(t):
+    sp = 50500.0 if t > 2 else 43800.0
+    return np.array([4.0, sp, 10 + 50 * (sp / 50500) ** 2, 60.0, 10.0, 0.0, 288.15, 101.325])
+
+
+def _vectors(n, seed=0, fault=None, onset=30.0, stuck_channel=None):
+    cfg = load_config()
+    model = ApuModel(ModelParams.from_config(cfg["model"]))
+    rng = np.random.default_rng(seed)
+    x = model.steady_state(_u(0))
+    out, frozen = [], None
+    for k in range(n):
+        t = 0.02 * k
+        if fault == "egt_overtemp" and t > onset:
+            x[5] = 30.0 * min(1.0, (t - onset) / 2.0)
+        x = model.f(x, _u(t), 0.02)
+        y = model.h(x) + rng.normal(0, SIG)
+        y = np.round(y, 2)
+        if stuck_channel is not None and t > onset:
+            frozen = y[stuck_channel] if frozen is None else frozen
+            y[stuck_channel] = frozen
+        out.append(MeasurementVector(t, y, np.ones(5, bool), _u(t), np.ones(8, bool)))
+    return out
+
+
+def test_step_fills_the_interface():
+    d = Diagnoser(load_config())
+    s = d.step(_vectors(1)[0])
+    assert s.state.shape == s.std.shape == (len(s.state_names),)
+    assert s.y_pred.shape == s.innovation.shape == s.normalized.shape == s.gated.shape == (5,)
+    assert s.posterior.shape == (len(HYPOTHESES),) and abs(s.posterior.sum() - 1) < 1e-12
+    assert s.map_hypothesis in HYPOTHESES and s.decision in HYPOTHESES and s.health_state in HEALTH_STATES
+
+
+def test_healthy_run_stays_normal_and_fault_is_raised_with_its_code():
+    d = Diagnoser(load_config())
+    healthy = [d.step(m) for m in _vectors(1500, seed=1)]
+    assert all(s.health_state == "NORMAL" for s in healthy[250:])
+    d = Diagnoser(load_config())
+    steps = [d.step(m) for m in _vectors(2500, seed=2, fault="egt_overtemp", onset=30.0)]
+    raised = [e for s in steps for e in s.events if e.kind == "raised"]
+    assert raised and raised[0].fault == "egt_overtemp" and raised[0].t > 30.0
+    assert raised[0].spn == 520193 and raised[0].fmi == 0 and raised[0].occurrence_count == 1
+    assert steps[-1].health_state == "CAUTION" and "egt_overtemp" in steps[-1].alarms
+
+
+def test_stuck_sensor_is_a_sensor_fault_never_an_engine_fault():
+    d = Diagnoser(load_config())
+    steps = [d.step(m) for m in _vectors(2500, seed=3, stuck_channel=2, onset=30.0)]
+    assert steps[-1].health_state == "SENSOR_FAULT"
+    assert steps[-1].stuck[2]
+    engine = {"egt_overtemp", "oil_pressure_drop", "fuel_flow_anomaly", "high_vibration", "hung_start"}
+    assert not engine & set(steps[-1].alarms)
+
+
+def test_missing_channel_skips_the_update_and_comm_fault_wins():
+    d = Diagnoser(load_config())
+    vs = _vectors(300, seed=4)
+    for m in vs[100:]:
+        m.valid[1] = False
+        m.y[1] = np.nan
+    steps = [d.step(m) for m in vs]
+    assert np.isnan(steps[-1].innovation[1]) and steps[-1].dof == 4
+    assert np.isfinite(steps[-1].state).all()
+    assert steps[-1].health_state == "SENSOR_FAULT"          # persistently invalid channel
+    d.set_comm_ok(False, vs[-1].t)
+    assert d.step(vs[-1]).health_state == "COMM_FAULT"
+
+
+def test_alarm_hysteresis():
+    a = AlarmLatch(raise_s=0.1, clear_s=1.0, clear_probability=0.9)
+    faulty = np.array([0.01, 0.99, 0, 0, 0, 0, 0, 0])
+    healthy = np.array([0.95, 0.05, 0, 0, 0, 0, 0, 0])
+    middling = np.array([0.8, 0.2, 0, 0, 0, 0, 0, 0])
+    ev = []
+    t = 0.0
+    for _ in range(10):
+        ev += a.step(t, "egt_overtemp", faulty); t += 0.02
+    assert [e.kind for e in ev] == ["raised"] and a.alarms == ("egt_overtemp",)
+    for _ in range(200):                                        # below clear level: stays latched
+        ev += a.step(t, "healthy", middling); t += 0.02
+    assert a.alarms == ("egt_overtemp",)
+    for _ in range(60):
+        ev += a.step(t, "healthy", healthy); t += 0.02
+    assert [e.kind for e in ev] == ["raised", "cleared"] and a.alarms == ()
+    for _ in range(10):
+        ev += a.step(t, "egt_overtemp", faulty); t += 0.02
+    assert ev[-1].occurrence_count == 2
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_baselines_share_the_step_interface(name):
+    b = BASELINES[name](load_config())
+    steps = [b.step(m) for m in _vectors(200, seed=5)]
+    assert all(np.isfinite(s.score) for s in steps)
+    assert all(s.decision in HYPOTHESES for s in steps)
