@@ -92,3 +92,16 @@ def test_python_can_j1939_parses_our_dm1(names):
     lamp_key = {"amber_warning": "awl", "red_stop": "rsl", "malfunction": "mil", "protect": "pl"}
     for e in entries:
         assert parser._lamp_status[lamp_key[e.lamp]] == DtcLamp.ON
+
+
+def test_apugw_faults_prints_table_and_json(capsys):
+    import json
+
+    from gateway.cli import main
+
+    assert main(["faults"]) == 0
+    out = capsys.readouterr().out
+    assert "oil_pressure_drop" in out and "520195" in out and "ATA 49-90" in out
+    assert main(["faults", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert [d["name"] for d in data] == list(HYPOTHESES)
