@@ -176,6 +176,11 @@ class CanUtils:
         self._dumps: list[Candump] = []
 
     @staticmethod
+    def receivers(iface: str) -> int | None:
+        """How many sockets listen on `iface` now (to wait for a process to bind); None if unknown."""
+        return _can_receivers(iface)
+
+    @staticmethod
     def require(*tools: str) -> None:
         missing = [t for t in tools if shutil.which(t) is None]
         if missing:
