@@ -351,3 +351,14 @@ def test_fast_path_is_active_and_statistics_match(full_log, tmp_path):
     for topic, objs in written["objs"].items():
         assert by_topic[topic] == len(objs)
     assert s.statistics.message_start_time == int(written["frames"][0][0].timestamp * 1e9)
+
+
+def test_schema_violations_helper(full_log, tmp_path):
+    from gateway.recording.reader import schema_violations
+    path, _ = full_log
+    assert schema_violations(path) == {}
+    with McapLog(tmp_path / "v.mcap") as log:
+        log.add_channel("/apu/posterior", schemas.posterior())
+        log.json("/apu/posterior", 1.0, {"t": 1.0, "posterior": {"healthy": 2.0}, "map": "x", "map_probability": 1})
+    v = schema_violations(tmp_path / "v.mcap")
+    assert list(v) == ["/apu/posterior"] and len(v["/apu/posterior"]) == 1

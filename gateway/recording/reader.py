@@ -256,4 +256,41 @@ def summary(path: str | os.PathLike) -> dict[str, Any]:
 
 
 __all__ = ["FileProblem", "iter_records", "iter_messages", "iter_json", "iter_frames", "frame_from_json",
-           "summary"]
+           "summary", "schema_violations"]
+
+
+def schema_violations(path: str | os.PathLike, limit: int = 10) -> dict[str, list[str]]:
+    """topic -> up to `limit` messages (described) that do not validate against the channel's JSON Schema.
+
+    Needs the `jsonschema` package (a test dependency). An empty dict means every JSON message of
+    every channel validates. Damage in the file is reported under the key "(file)".
+    """
+    import jsonschema  # test-time dependency, imported only here
+
+    problems: list[FileProblem] = []
+    validators: dict[int, Any] = {}
+    schemas_by_id: dict[int, Schema] = {}
+    topics: dict[int, str] = {}
+    out: dict[str, list[str]] = {}
+    for rec in iter_records(path, problems):
+        if isinstance(rec, Schema):
+            schemas_by_id[rec.id] = rec
+        elif isinstance(rec, Channel) and rec.id not in topics:
+            topics[rec.id] = rec.topic
+            sch = schemas_by_id.get(rec.schema_id)
+            if sch is not None and sch.encoding == "jsonschema":
+                validators[rec.id] = jsonschema.Draft202012Validator(json.loads(sch.data))
+        elif isinstance(rec, Message) and rec.channel_id in validators:
+            try:
+                obj = json.loads(rec.data)
+                err = next(iter(validators[rec.channel_id].iter_errors(obj)), None)
+                what = None if err is None else f"{'/'.join(map(str, err.path)) or '(root)'}: {err.message}"
+            except ValueError as exc:
+                what = f"not JSON: {exc}"
+            if what is not None:
+                lst = out.setdefault(topics[rec.channel_id], [])
+                if len(lst) < limit:
+                    lst.append(f"log time {rec.log_time} ns: {what}")
+    if problems:
+        out["(file)"] = [str(p) for p in problems]
+    return out
