@@ -34,9 +34,9 @@ def test_gateway_decodes_cansend_frames_and_candump_sees_its_frames(tmp_dir, dbc
 
     def ecu() -> None:  # waits for the gateway's socket, then plays the ECU with cansend
         try:
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + 3   # the gateway runs 6 s: send well within them
             while (can_utils.receivers(vcan_channel) or 0) <= before and time.monotonic() < deadline:
-                time.sleep(0.02)
+                time.sleep(0.02)  # without /proc/net/can this simply waits the 3 s
             time.sleep(0.2)
             for data in sent:
                 can_utils.cansend(vcan_channel, f"{m1.frame_id:03X}#{data.hex().upper()}")
@@ -47,7 +47,7 @@ def test_gateway_decodes_cansend_frames_and_candump_sees_its_frames(tmp_dir, dbc
     thread = threading.Thread(target=ecu, daemon=True)
     thread.start()
     log = tmp_dir / "run.mcap"
-    rc = main(["run", "-i", "socketcan", "-c", vcan_channel, "--duration", "4", "--log", str(log), "-q"])
+    rc = main(["run", "-i", "socketcan", "-c", vcan_channel, "--duration", "6", "--log", str(log), "-q"])
     thread.join(30)
     lines = dump.stop()
     err = capsys.readouterr().err
