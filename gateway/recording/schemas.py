@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Iterable
 
-from gateway.contract import AUXILIARY, HYPOTHESES, INPUTS, MEASURED, MEASURED_NAMES
+from gateway.contract import AUXILIARY, HYPOTHESES, INPUTS, MEASURED, MEASURED_NAMES, MODES
 
 DRAFT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -86,8 +86,10 @@ def measurement(db=None) -> dict[str, Any]:
         if sig.maximum is not None:
             p["maximum"] = sig.maximum
         props[name] = p
+    props["mode_name"] = {"enum": [*MODES, None], "description": "Mode's DBC value name (null when not valid)"}
+    required = ["t", *(m[0] for m in MEASURED + INPUTS)]  # auxiliary channels may be absent
     return _obj("apugw.Measurement", "Decoded and assembled ECU measurement vector (null = not valid or stale).",
-                props)
+                props, required)
 
 
 def _named(names: Iterable[str], item: dict[str, Any], description: str) -> dict[str, Any]:
