@@ -1,0 +1,285 @@
+"""The APU "truth" plant: a nonlinear single-shaft gas turbine, integrated at a fixed step.
+
+State: spool speed n (fraction of 100 %), fuel metering valve output, EGT, oil
+pressure, oil temperature, vibration, and the ECU's sensor lags (the ECU reads
+lagged values; the truth is the physical state).
+
+Spool (torque balance, omega = omega_100 * n):
+
+    J * omega_100 * dn/dt = T_turbine + T_starter - T_compressor - T_bleed - T_generator - T_friction
+
+    T_turbine    = eta * w * n_e^(x-1) * eta_c(n) * (1 - m_hung * s_h * g(n)) * W_f * LHV / omega_100
+                   (shaft work fraction w * n^x of the fuel heat; n_e = max(n, 0.05))
+    eta_c(n)     = 1 - c0 * exp(-n / c1)                   combustion efficiency
+    T_compressor = (T_c100 * n^2 + B * exp(-((n - n_B)/w_B)^2)) * delta / sqrt(theta)
+                   (delta = p/101.325, theta = T_in/288.15; B: the low-efficiency region the start
+                    must cross, where a weak starter hangs)
+    T_bleed      = T_b100 * (bleed/100) * n^2 * delta / sqrt(theta)
+    T_generator  = P_gen / (eta_gen * omega)
+    T_friction   = T_coulomb * tanh(n / 0.005) + T_viscous * n
+    T_starter    = min(T_cmd, T_max, P_max / omega) * (1 - m_hung)
+    (hung_start: m_hung of the starter torque and s_h * m_hung of the light-off torque lost,
+     g(n) = exp(-((n - n_B) / (1.5 w_B))^2), i.e. where the start has least margin)
+
+Fuel: W_f = valve * (1 + metering_error), valve' = (W_cmd - valve) / tau_valve.
+
+EGT (first-order lag tau_egt towards)
+
+    EGT_ss = T_in + b * n^2 * theta + a * far + excess_egt * W_f / W_f,full
+    far    = W_f / m_air,  m_air = m_100 * n * delta / theta
+
+Oil pressure (lag tau_p towards) p_ss = (p0 * (1 - exp(-n/0.05)) + k * n^2) * (1 - c_v (T_oil - 60)) - drop * n^2.
+Oil temperature (lag tau_T towards) T_in - 273.15 + (offset * min(1, n/0.1) + r_n * n + r_l * P_gen) + rise.
+Vibration (RMS detector lag towards) (v_0 + excess) * n^2 + u * n^2 * A(n / n_c), A = resonance amplification.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gateway.errors import UsageError
+
+TYPES_DIR = Path(__file__).resolve().parent / "types"
+ISA_T_K = 288.15
+ISA_P_KPA = 101.325
+# Parameters that vary from unit to unit (scaled by 1 + mismatch * N(0, 1), clipped to +-2.5 sigma).
+UNIT_SPREAD: tuple[tuple[str, str], ...] = (
+    ("spool", "inertia_kgm2"), ("spool", "friction_coulomb_nm"), ("spool", "friction_viscous_nm"),
+    ("compressor", "drag_torque_100_nm"), ("compressor", "bleed_torque_100_nm"), ("compressor", "air_flow_100_kgs"),
+    ("turbine", "shaft_work_fraction"), ("turbine", "fuel_valve_lag_s"),
+    ("starter", "max_torque_nm"), ("starter", "max_power_kw"),
+    ("egt", "lag_s"), ("egt", "far_gain_k"), ("egt", "compression_rise_k"),
+    ("oil", "pressure_base_kpa"), ("oil", "pressure_gain_kpa"), ("oil", "pressure_lag_s"),
+    ("oil", "temp_rise_speed_degc"),
+    ("vibration", "base_100_mm_s"), ("vibration", "imbalance_100_mm_s"), ("vibration", "critical_speed"),
+)
+
+
+def load_apu_type(name_or_path: str | Path = "apu131") -> dict[str, Any]:
+    """The parameters of one APU type (sim/types/NAME.toml, or a path to such a file)."""
+    p = Path(name_or_path)
+    if p.suffix != ".toml":
+        p = TYPES_DIR / f"{name_or_path}.toml"
+    if not p.is_file():
+        known = ", ".join(sorted(f.stem for f in TYPES_DIR.glob("*.toml")))
+        raise UsageError(f"APU type {name_or_path!r}: no file {p} (known types: {known})")
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{p}: not valid TOML: {exc}") from exc
+
+
+def draw_unit(apu_type: dict[str, Any], mismatch: float, rng: np.random.Generator) -> dict[str, Any]:
+    """One unit of the type: every UNIT_SPREAD parameter scaled by 1 + mismatch * z, z ~ N(0,1) clipped to +-2.5."""
+    unit = {k: dict(v) if isinstance(v, dict) else v for k, v in apu_type.items()}
+    z = np.clip(rng.standard_normal(len(UNIT_SPREAD)), -2.5, 2.5)
+    for (sec, key), zi in zip(UNIT_SPREAD, z):
+        unit[sec][key] = float(apu_type[sec][key]) * (1.0 + mismatch * float(zi))
+    return unit
+
+
+@dataclass(slots=True)
+class FaultEffects:
+    """What the active fault does to the plant at this instant (neutral values = healthy)."""
+
+    turbine_efficiency: float = 1.0   # multiplier on the turbine's shaft work (egt_overtemp < 1)
+    egt_excess_k: float = 0.0         # EGT excess at full-power fuel flow, K (scaled by W_f / W_f,full)
+    metering_error: float = 0.0       # delivered fuel = valve * (1 + metering_error)
+    starter_loss: float = 0.0         # hung_start: fraction of starter and light-off torque lost
+    oil_drop_kpa: float = 0.0         # oil pressure deficit at 100 % speed (~ n^2), kPa
+    oil_temp_rise_degc: float = 0.0   # extra oil temperature, degC
+    vibration_excess_mm_s: float = 0.0  # vibration excess at 100 % speed (~ n^2), mm/s
+
+
+HEALTHY = FaultEffects()
+
+
+@dataclass(slots=True)
+class PlantState:
+    n: float = 0.0            # spool speed, fraction of 100 %
+    valve: float = 0.0        # metering valve output, kg/h
+    fuel_flow: float = 0.0    # delivered fuel, kg/h
+    egt: float = ISA_T_K      # K
+    oil_pressure: float = 0.0  # kPa
+    oil_temp: float = 15.0    # degC
+    vibration: float = 0.0    # mm/s
+    starter_torque: float = 0.0  # delivered starter torque, N m
+    # ECU sensor front ends (lagged readings before noise)
+    s_speed: float = 0.0
+    s_egt: float = ISA_T_K
+    s_oil_pressure: float = 0.0
+    s_fuel_flow: float = 0.0
+    s_oil_temp: float = 15.0
+
+
+@dataclass
+class ApuPlant:
+    """The plant of one unit (parameters already drawn) in one ambient. `step` advances it by dt."""
+
+    unit: dict[str, Any]
+    inlet_temp_k: float = ISA_T_K
+    ambient_pressure_kpa: float = ISA_P_KPA
+    state: PlantState = field(default_factory=PlantState)
+
+    def __post_init__(self) -> None:
+        u = self.unit
+        sp, co, tu, st, eg, oi, vi, se = (u["spool"], u["compressor"], u["turbine"], u["starter"], u["egt"],
+                                          u["oil"], u["vibration"], u["sensors"])
+        self.rated_rpm = float(sp["rated_speed_rpm"])
+        self.omega100 = self.rated_rpm * 2.0 * math.pi / 60.0
+        self.j_omega = float(sp["inertia_kgm2"]) * self.omega100
+        self.t_coul = float(sp["friction_coulomb_nm"])
+        self.t_visc = float(sp["friction_viscous_nm"])
+        self.eta_gen = float(sp["generator_efficiency"])
+        self.tc100 = float(co["drag_torque_100_nm"])
+        self.tb100 = float(co["bleed_torque_100_nm"])
+        self.m100 = float(co["air_flow_100_kgs"])
+        self.bump = float(co["start_drag_bump_nm"])
+        self.bump_n = float(co["start_drag_bump_speed"])
+        self.bump_w = float(co["start_drag_bump_width"])
+        self.lhv = float(tu["fuel_lhv_mj_kg"]) * 1e6
+        self.work = float(tu["shaft_work_fraction"])
+        self.work_exp = float(tu["work_fraction_exponent"])
+        self.comb_c0 = float(tu["combustion_loss_low_speed"])
+        self.comb_c1 = float(tu["combustion_loss_speed"])
+        self.tau_valve = float(tu["fuel_valve_lag_s"])
+        self.hung_turbine = float(tu.get("hung_start_turbine_share", 0.5))
+        self.st_tmax = float(st["max_torque_nm"])
+        self.st_pmax = float(st["max_power_kw"]) * 1e3
+        self.tau_egt = float(eg["lag_s"])
+        self.egt_a = float(eg["far_gain_k"])
+        self.egt_b = float(eg["compression_rise_k"])
+        self.oil_p0 = float(oi["pressure_base_kpa"])
+        self.oil_k = float(oi["pressure_gain_kpa"])
+        self.oil_visc = float(oi["viscosity_coeff_per_degc"])
+        self.tau_oil_p = float(oi["pressure_lag_s"])
+        self.tau_oil_t = float(oi["temp_lag_s"])
+        self.oil_rn = float(oi["temp_rise_speed_degc"])
+        self.oil_rl = float(oi["temp_rise_load_degc_per_kw"])
+        self.oil_off = float(oi["temp_rise_offset_degc"])
+        self.vib0 = float(vi["base_100_mm_s"])
+        self.vib_u = float(vi["imbalance_100_mm_s"])
+        self.vib_nc = float(vi["critical_speed"])
+        self.vib_zeta = float(vi["damping_ratio"])
+        self.tau_vib = float(vi["lag_s"])
+        self.tau_s = {k: float(se[f"{k}_lag_s"]) for k in ("rotor_speed", "egt", "oil_pressure", "fuel_flow",
+                                                           "oil_temp")}
+        self.theta = self.inlet_temp_k / ISA_T_K
+        self.delta = self.ambient_pressure_kpa / ISA_P_KPA
+        self.density = self.delta / math.sqrt(self.theta)   # drag and schedule correction delta/sqrt(theta)
+        self.wf_full = self.full_power_fuel_kgh()
+        s = self.state
+        s.egt = s.s_egt = self.inlet_temp_k
+        s.oil_temp = s.s_oil_temp = self.inlet_temp_k - 273.15
+        self._alpha_cache: dict[float, tuple[float, ...]] = {}
+
+    # ----------------------------------------------------------------- references
+    def full_power_fuel_kgh(self, generator_kw: float | None = None, bleed_pct: float = 100.0) -> float:
+        """Steady fuel flow at 100 % speed with rated generator load and full bleed, ISA sea level, kg/h."""
+        if generator_kw is None:
+            generator_kw = float(self.unit["spool"].get("rated_generator_kw", 90.0))
+        torque = (self.tc100 + self.tb100 * bleed_pct / 100.0 + self.t_coul + self.t_visc
+                  + generator_kw * 1e3 / (self.eta_gen * self.omega100))
+        eta_c = 1.0 - self.comb_c0 * math.exp(-1.0 / self.comb_c1)
+        per_kgs = self.work * eta_c * self.lhv / self.omega100
+        return torque / per_kgs * 3600.0
+
+    def full_power_far(self) -> float:
+        """Fuel-air ratio at full power, ISA (used to split the egt_overtemp excess)."""
+        return self.wf_full / 3600.0 / self.m100
+
+    def nominal_drag_nm(self, n: float) -> float:
+        """Compressor and friction torque at speed n in this ambient (the start converter's assist schedule)."""
+        return self.tc100 * n * n * self.density + self.t_coul + self.t_visc * n
+
+    # ----------------------------------------------------------------- dynamics
+    def _alphas(self, dt: float) -> tuple[float, ...]:
+        a = self._alpha_cache.get(dt)
+        if a is None:
+            f = lambda tau: 1.0 - math.exp(-dt / tau) if tau > 0 else 1.0  # noqa: E731 (exact first-order step)
+            ts = self.tau_s
+            a = (f(self.tau_valve), f(self.tau_egt), f(self.tau_oil_p), f(self.tau_oil_t), f(self.tau_vib),
+                 f(ts["rotor_speed"]), f(ts["egt"]), f(ts["oil_pressure"]), f(ts["fuel_flow"]), f(ts["oil_temp"]))
+            self._alpha_cache[dt] = a
+        return a
+
+    def step(self, dt: float, fuel_cmd_kgh: float, starter_cmd_nm: float, generator_kw: float,
+             bleed_pct: float, fx: FaultEffects = HEALTHY) -> PlantState:
+        """Advance by dt (s) with the ECU's commands held; returns the (mutated) state."""
+        s = self.state
+        a_valve, a_egt, a_op, a_ot, a_vib, a_sn, a_se, a_sp, a_sf, a_st = self._alphas(dt)
+        n = s.n
+        ne = n if n > 0.05 else 0.05
+        dens = self.density
+        # fuel metering valve (actuator lag) and the metering fault
+        valve = s.valve + a_valve * (fuel_cmd_kgh - s.valve)
+        if valve < 0.0:
+            valve = 0.0
+        wf = valve * (1.0 + fx.metering_error)
+        wf_kgs = wf / 3600.0
+        # torques
+        m_hung = fx.starter_loss
+        g_hung = 0.0
+        if m_hung:  # light-off torque lost where the start has least margin (around the drag bump)
+            xh = (n - self.bump_n) / (1.5 * self.bump_w)
+            g_hung = self.hung_turbine * math.exp(-xh * xh)
+        eta_c = 1.0 - self.comb_c0 * math.exp(-n / self.comb_c1)
+        t_turb = (fx.turbine_efficiency * self.work * ne ** (self.work_exp - 1.0) * eta_c
+                  * (1.0 - m_hung * g_hung) * wf_kgs * self.lhv / self.omega100)
+        omega = self.omega100 * ne
+        t_st = starter_cmd_nm
+        if t_st > 0.0:
+            lim = self.st_pmax / omega
+            if lim > self.st_tmax:
+                lim = self.st_tmax
+            if t_st > lim:
+                t_st = lim
+            t_st *= 1.0 - m_hung
+        else:
+            t_st = 0.0
+        n2 = n * n
+        x = (n - self.bump_n) / self.bump_w
+        t_drag = ((self.tc100 + self.tb100 * bleed_pct * 0.01) * n2 + (self.bump * math.exp(-x * x) if x * x < 16.0
+                                                                         else 0.0)) * dens
+        t_gen = generator_kw * 1e3 / (self.eta_gen * omega) if generator_kw > 0.0 else 0.0
+        t_fric = self.t_coul * math.tanh(n / 0.005) + self.t_visc * n
+        n_new = n + dt * (t_turb + t_st - t_drag - t_gen - t_fric) / self.j_omega
+        if n_new < 0.0:
+            n_new = 0.0
+        # EGT
+        theta = self.theta
+        m_air = self.m100 * ne * self.delta / theta
+        egt_ss = (self.inlet_temp_k + self.egt_b * n2 * theta + self.egt_a * wf_kgs / m_air
+                  + fx.egt_excess_k * wf / self.wf_full)
+        egt = s.egt + a_egt * (egt_ss - s.egt)
+        # oil
+        oil_t_ss = (self.inlet_temp_k - 273.15 + self.oil_off * (n * 10.0 if n < 0.1 else 1.0)
+                    + self.oil_rn * n + self.oil_rl * generator_kw + fx.oil_temp_rise_degc)
+        oil_t = s.oil_temp + a_ot * (oil_t_ss - s.oil_temp)
+        p_ss = ((self.oil_p0 * (1.0 - math.exp(-n / 0.05)) + self.oil_k * n2) * (1.0 - self.oil_visc * (oil_t - 60.0))
+                - fx.oil_drop_kpa * n2)
+        if p_ss < 0.0:
+            p_ss = 0.0
+        oil_p = s.oil_pressure + a_op * (p_ss - s.oil_pressure)
+        # vibration: balanced-rotor term + imbalance through the first critical speed + fault
+        r = n / self.vib_nc
+        amp = 1.0 / math.sqrt((1.0 - r * r) ** 2 + (2.0 * self.vib_zeta * r) ** 2)
+        vib_ss = (self.vib0 + fx.vibration_excess_mm_s) * n2 + self.vib_u * n2 * amp
+        vib = s.vibration + a_vib * (vib_ss - s.vibration)
+        # write back, then the ECU's sensor front ends
+        s.n, s.valve, s.fuel_flow, s.egt, s.oil_temp, s.oil_pressure, s.vibration = (
+            n_new, valve, wf, egt, oil_t, oil_p, vib)
+        s.starter_torque = t_st
+        s.s_speed += a_sn * (n_new - s.s_speed)
+        s.s_egt += a_se * (egt - s.s_egt)
+        s.s_oil_pressure += a_sp * (oil_p - s.s_oil_pressure)
+        s.s_fuel_flow += a_sf * (wf - s.s_fuel_flow)
+        s.s_oil_temp += a_st * (oil_t - s.s_oil_temp)
+        return s
