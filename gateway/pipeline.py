@@ -100,6 +100,11 @@ def _num(v) -> float | None:
     return None if math.isnan(f) or math.isinf(f) else f
 
 
+def _named(names, values) -> dict:
+    """{name: value} with NaN and infinities as None (JSON has neither)."""
+    return {n: (v if v == v and v not in (math.inf, -math.inf) else None) for n, v in zip(names, values.tolist())}
+
+
 class Pipeline:
     def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus"):
         self.db = db
@@ -138,6 +143,8 @@ class Pipeline:
         # callables (vector, step) run after each diagnosis step: the evaluation's baselines see
         # exactly the vectors the method sees
         self.observers: list = []
+        self.log = None                # the shell's McapLog, if any: its health shows in stats and heartbeat
+        self._comm_next = -math.inf    # comm supervision runs every 10 ms of frame time, not per frame
         self._register_channels()
 
     # -- setup --------------------------------------------------------------------------------
@@ -279,19 +286,19 @@ class Pipeline:
         names = step.state_names
         self.sink.json("/apu/estimate", t, {
             "t": t,
-            "state": {n: _num(step.state[i]) for i, n in enumerate(names)},
-            "std": {n: _num(step.std[i]) for i, n in enumerate(names)},
+            "state": _named(names, step.state),
+            "std": _named(names, step.std),
         })
         self.sink.json("/apu/innovation", t, {
             "t": t,
-            "innovation": {n: _num(step.innovation[i]) for i, n in enumerate(MEASURED_NAMES)},
-            "normalized": {n: _num(step.normalized[i]) for i, n in enumerate(MEASURED_NAMES)},
+            "innovation": _named(MEASURED_NAMES, step.innovation),
+            "normalized": _named(MEASURED_NAMES, step.normalized),
             "nis": _num(step.nis), "dof": int(step.dof),
             "gated": [n for i, n in enumerate(MEASURED_NAMES) if step.gated[i]],
         })
         self.sink.json("/apu/posterior", t, {
             "t": t,
-            "posterior": {h: float(step.posterior[i]) for i, h in enumerate(HYPOTHESES)},
+            "posterior": dict(zip(HYPOTHESES, step.posterior.tolist())),
             "map": step.map_hypothesis, "map_probability": float(step.map_probability),
         })
 
@@ -350,7 +357,9 @@ class Pipeline:
         """Periodic work due at frame time t."""
         if t == -math.inf:
             return []
-        self._update_comm(t)
+        if t >= self._comm_next:
+            self._comm_next = t + 0.01
+            self._update_comm(t)
         if not self.comm_ok and self.health_state != "COMM_FAULT" and self.last_step is not None:
             # no vector comes while the ECU is silent: the health state must still change
             self.health_state = "COMM_FAULT"
@@ -368,6 +377,10 @@ class Pipeline:
             est = {n: float(step.state[i]) for i, n in enumerate(step.state_names)}
             out.extend(self._emit(self.encoder.estimates(t, est)))
         if self._due("heartbeat", t):
+            if self.log is None:
+                self.log_state = "OFF"
+            elif getattr(self.log, "failed", False):
+                self.log_state = "ERROR"
             state = "NO_ECU" if not self.comm_ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
             out.extend(self._emit([self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx,
                                                           self.stats.error_total(), self.stats.clashes)]))
@@ -390,6 +403,9 @@ class Pipeline:
 
     def stats_record(self, t: float, rates: dict | None = None) -> dict:
         st = self.stats
+        if self.log is not None:
+            st.log_errors = int(getattr(self.log, "log_errors", 0))
+            self.log_state = "ERROR" if getattr(self.log, "failed", False) else "OK"
         return {"t": t, "frames_rx": st.frames_rx, "frames_tx": st.frames_tx, "rates_fps": rates or {},
                 "errors": dict(st.errors), "unknown_ids": st.unknown_ids, "clashes": st.clashes,
                 "dropped": st.dropped, "log_errors": st.log_errors, "vectors": st.vectors, "decoded": st.decoded,

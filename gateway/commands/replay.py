@@ -44,6 +44,7 @@ examples:
         log = open_log(args.log, dbc_path, cfg, {"mode": "replay", "source": str(src), "unit": args.unit or ""})
         timeline = TimelineSink()
         pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline), ts_source="recorded")
+        pipeline.log = log
         try:
             res = replay_file(src, pipeline, realtime=args.realtime, include_tx=args.include_tx)
         except UsageError:

@@ -45,6 +45,7 @@ examples:
         timeline = TimelineSink()
         sink = TeeSink(log if log is not None else NullSink(), timeline)
         pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus")
+        pipeline.log = log
         info = tune_socketcan(bus)
         first = [bus]
 

@@ -61,6 +61,7 @@ examples:
         timeline = TimelineSink()
         collect = CollectingSink(keep_frames=False, topics={"/apu/measurement", "/apu/estimate"})
         pipeline = Pipeline(db, cfg, TeeSink(log, timeline, collect), ts_source="bus")
+        pipeline.log = log
         channel = f"apugw-demo-{os.getpid()}"
         # preserve_timestamps: the frames keep the ECU's (simulated) send time, so the gateway's
         # clock is the ECU's even when the demo runs faster than real time
