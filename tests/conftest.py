@@ -18,7 +18,9 @@ tmp_dir           a fresh temporary directory (pathlib.Path; pytest's tmp_path)
 dbc_path          the project's DBC, dbc/apu.dbc
 virtual_channel   a python-can `virtual` channel name unique to the test (no cross-talk)
 can_utils         can-utils as subprocesses with timeouts: candump (-L to a file, in the
-                  background), cansend, canplayer, and run(cmd) for anything else
+                  background), cansend, canplayer, cangen / background(cmd) (stopped at the
+                  end of the test), link(iface, "up"|"down"), receivers(iface) (sockets bound
+                  to it, to wait for a process), and run(cmd) for anything else
 vcan_channel      "vcan0", after checking it exists (skip / fail as above)
 """
 
@@ -174,6 +176,7 @@ class CanUtils:
 
     def __init__(self) -> None:
         self._dumps: list[Candump] = []
+        self._procs: list[subprocess.Popen] = []
 
     @staticmethod
     def receivers(iface: str) -> int | None:
@@ -233,7 +236,35 @@ class CanUtils:
         self.require("canplayer")
         return self.run(["canplayer", *args], timeout=timeout)
 
+    def background(self, cmd: Sequence[str], stdout_path: Path | None = None) -> subprocess.Popen:
+        """Start a long-running tool (cangen, canplayer -l i, ...); stopped (SIGINT) when the test ends."""
+        self.require(cmd[0])
+        out = open(stdout_path, "w") if stdout_path else subprocess.DEVNULL
+        proc = subprocess.Popen(list(cmd), stdout=out, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        if stdout_path:
+            out.close()
+        self._procs.append(proc)
+        return proc
+
+    def cangen(self, iface: str, args: Sequence[str] = ("-g", "1"), count: int | None = None) -> subprocess.Popen:
+        """`cangen IFACE ARGS` in the background (e.g. ["-g", "0.125", "-I", "7A0"] for 8,000 frames/s)."""
+        extra = ["-n", str(count)] if count is not None else []
+        return self.background(["cangen", iface, *args, *extra])
+
+    def link(self, iface: str, state: str, timeout: float = 10.0) -> None:
+        """`ip link set IFACE up|down` (root; inside the UML guest we are root)."""
+        assert state in ("up", "down")
+        self.run(["ip", "link", "set", iface, state], timeout=timeout)
+
     def close(self) -> None:
+        for p in self._procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
         for d in self._dumps:
             if d.proc.poll() is None:
                 with contextlib.suppress(Exception):

@@ -54,3 +54,13 @@ def write_recording(path: str | Path, frames: Iterable[can.Message]) -> Path:
         for m in frames:
             writer.on_message_received(m)
     return path
+
+
+def recorded_scenario(duration_s: float, dbc_path: str | Path | None = None) -> list[can.Message]:
+    """A short recorded ECU scenario: the simulator's (sim.scenario.run_scenario) once it exists,
+    else `ecu_frames` (EngineData1/2 encoded here)."""
+    try:
+        from sim.scenario import Scenario, run_scenario
+    except ImportError:
+        return ecu_frames(duration_s, dbc_path=dbc_path)
+    return list(run_scenario(Scenario(duration_s=duration_s, seed=7)).frames)

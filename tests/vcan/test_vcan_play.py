@@ -15,7 +15,7 @@ import pytest
 
 from gateway.cli import main
 from gateway.contract import load_database
-from test_player_helpers import ecu_frames, write_recording
+from test_player_helpers import recorded_scenario, write_recording
 
 pytestmark = pytest.mark.vcan
 
@@ -32,7 +32,7 @@ def _signals(text: str) -> dict[str, float]:
 
 
 def test_play_onto_vcan0_decodes_to_the_recorded_values(tmp_dir, dbc_path, vcan_channel, can_utils, capsys):
-    frames = ecu_frames(0.6, dbc_path=dbc_path)          # 90 frames, 0.6 s at 1x
+    frames = recorded_scenario(0.6, dbc_path=dbc_path)   # ~100 frames, 0.6 s at 1x
     rec = write_recording(tmp_dir / "scenario.blf", frames)
     dump = can_utils.candump(vcan_channel, tmp_dir / "candump.log")
     rc = main(["play", str(rec), "-i", "socketcan", "-c", vcan_channel])
