@@ -142,3 +142,17 @@ def test_nis_and_dof_reported():
     assert ekf.dof == 3
     assert np.isnan(ekf.innovation[1]) and np.isnan(ekf.innovation[4])
     assert ekf.nis > 0
+
+
+def test_fast_path_f_and_jacobian_equal_the_readable_ones():
+    model = ApuModel(ModelParams.from_config(load_config()["model"]))
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        u = _profile(rng.uniform(0, 20))
+        x = model.steady_state(u) * (1 + 0.05 * rng.standard_normal(N_STATE))
+        x[5:] = rng.normal(0, 0.05, 6) * [100, 100, 1, 1, 1, 1000]
+        dt = rng.uniform(0.001, 0.5)
+        F = np.eye(N_STATE)
+        xf = model.f_and_jacobian(F, x, u, dt)
+        np.testing.assert_allclose(xf, model.f(x, u, dt), rtol=1e-13, atol=1e-9)
+        np.testing.assert_allclose(F, model.jacobian_f(x, u, dt), rtol=1e-13, atol=1e-15)

@@ -53,28 +53,26 @@ class GaussianMixtureLikelihood:
 
     def __init__(self, means: np.ndarray, covs: np.ndarray, weights: np.ndarray, owner: np.ndarray,
                  n_hyp: int):
-        self.means = np.asarray(means, float)           # (C, d)
-        self.covs = np.asarray(covs, float)             # (C, d, d)
-        self.weights = np.asarray(weights, float)       # (C,)
-        self.owner = np.asarray(owner, int)             # (C,) hypothesis index
+        order = np.argsort(np.asarray(owner), kind="stable")   # components grouped by hypothesis
+        self.means = np.asarray(means, float)[order]           # (C, d)
+        self.covs = np.asarray(covs, float)[order]             # (C, d, d)
+        self.weights = np.asarray(weights, float)[order]       # (C,)
+        self.owner = np.asarray(owner, int)[order]             # (C,) hypothesis index
         self.n_hyp = n_hyp
         C, d = self.means.shape
         self.d = d
-        L = np.linalg.cholesky(self.covs)
-        self.Linv = np.linalg.inv(L)                    # (C, d, d): z = Linv (s - mu)
-        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
-        self.const = np.log(self.weights) - 0.5 * logdet - 0.5 * d * LOG_2PI   # (C,)
-        # padded (H, Cmax) index table for a vectorised logsumexp per hypothesis
         counts = np.bincount(self.owner, minlength=n_hyp)
         if (counts == 0).any():
             raise ValueError("every hypothesis needs at least one component")
-        cmax = counts.max()
-        self.table = np.full((n_hyp, cmax), C, int)     # C -> points at a -inf slot
-        fill = np.zeros(n_hyp, int)
-        for c, h in enumerate(self.owner):
-            self.table[h, fill[h]] = c
-            fill[h] += 1
-        self._buf = np.full(C + 1, -np.inf)
+        L = np.linalg.cholesky(self.covs)
+        self.Linv = np.linalg.inv(L)                           # (C, d, d): z = Linv (s - mu)
+        logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+        self.const = np.log(self.weights) - 0.5 * logdet - 0.5 * d * LOG_2PI   # (C,)
+        # hot path: z for all components in one product, z = A s - b, A = stacked Linv, b = Linv mu
+        self._A = self.Linv.reshape(C * d, d).copy()
+        self._b = np.einsum("cij,cj->ci", self.Linv, self.means).reshape(C * d)
+        self._starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._C = C
 
     def component_logpdf(self, s: np.ndarray) -> np.ndarray:
         """log N(s; mu_c, Sigma_c) for every component c (without the weight)."""
@@ -82,13 +80,12 @@ class GaussianMixtureLikelihood:
         return self.const - np.log(self.weights) - 0.5 * np.einsum("ci,ci->c", z, z)
 
     def loglik(self, s: np.ndarray) -> np.ndarray:
-        """log p(s | F_i), (H,)."""
-        z = np.einsum("cij,cj->ci", self.Linv, s - self.means)
-        buf = self._buf
-        buf[:-1] = self.const - 0.5 * np.einsum("ci,ci->c", z, z)
-        g = buf[self.table]                               # (H, Cmax)
-        m = g.max(axis=1)
-        return m + np.log(np.exp(g - m[:, None]).sum(axis=1))
+        """log p(s | F_i), (H,): per hypothesis, logsumexp over its components (max-shifted)."""
+        z = self._A @ s - self._b
+        g = self.const - 0.5 * (z * z).reshape(self._C, self.d).sum(axis=1)
+        gmax = np.maximum.reduceat(g, self._starts)
+        e = np.exp(g - gmax[self.owner])
+        return np.log(np.add.reduceat(e, self._starts)) + gmax
 
 
 def transition_matrix(n_hyp: int, dt: float, onset_rate: float, clear_rate: float,
@@ -131,7 +128,6 @@ class RecursiveClassifier:
 
     def reset(self) -> None:
         self.posterior = self.prior.copy()
-        self.log_posterior = np.log(self.posterior)
         self.loglik = np.zeros(len(self.prior))
 
     def step(self, s: np.ndarray, extra_loglik: np.ndarray | None = None) -> np.ndarray:
@@ -142,17 +138,23 @@ class RecursiveClassifier:
         return self.step_loglik(ll)
 
     def step_loglik(self, ll: np.ndarray) -> np.ndarray:
-        """Forward step from given log-likelihoods log p(s_k | F_i) (H,)."""
+        """Forward step from given log-likelihoods log p(s_k | F_i) (H,).
+
+        pi_k = w ⊙ pred / sum(w ⊙ pred), w = exp(kappa (ll - max ll)), pred = max(M^T pi_{k-1}, floor):
+        the log domain's shift by the largest log-likelihood, so no likelihood under- or overflows.
+        """
         self.loglik = ll
         pred = self.MT @ self.posterior
-        np.maximum(pred, self.floor, out=pred)   # keeps log finite; far below any decision level
-        with np.errstate(divide="ignore"):      # floor = 0 (literal eq. 10) may give log(0) = -inf
-            a = self.kappa * ll + np.log(pred)
-        m = a.max()
-        a -= m + math.log(np.exp(a - m).sum())
-        self.log_posterior = a
-        self.posterior = np.exp(a)
-        return self.posterior
+        np.maximum(pred, self.floor, out=pred)   # keeps every hypothesis reachable; far below any decision level
+        p = np.exp(self.kappa * (ll - ll.max())) * pred
+        p /= p.sum()
+        self.posterior = p
+        return p
+
+    @property
+    def log_posterior(self) -> np.ndarray:
+        with np.errstate(divide="ignore"):
+            return np.log(self.posterior)
 
     # -- decisions ------------------------------------------------------------------------------
     def decide_map(self) -> int:

@@ -12,7 +12,7 @@ One step at time t_k with inputs u and a partial measurement y (valid mask)::
               (an EMI spike must not drag the state); after gate_max_consecutive drops in a row
               the channel is taken again (a real step is not locked out for ever)
     with the m accepted rows (H_a, r_a, R_a, S_a = H_a P_pred H_a^T + R_a):
-    K       = P_pred H_a^T S_a^{-1}                 (S_a^{-1} through a Cholesky solve)
+    K       = P_pred H_a^T S_a^{-1}                 (LAPACK dposv: Cholesky of S_a, then solves)
     x       = x_pred + K r_a
     P       = (I - K H_a) P_pred (I - K H_a)^T + K R_a K^T          (Joseph form)
     NIS     = r_a^T S_a^{-1} r_a,  dof = m
@@ -24,6 +24,7 @@ no channel left the step is a pure prediction (NIS 0, dof 0).
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg.lapack import dposv
 
 from gateway.estimation.model import N_MEAS, N_STATE, ApuModel
 
@@ -57,15 +58,14 @@ class Ekf:
         self.used = np.zeros(m, bool)
         self.nis = 0.0
         self.dof = 0
-        self._gate_run = np.zeros(m, int)
+        self._gate_run = [0] * m
         self.K = np.zeros((n, 0))
 
     # ------------------------------------------------------------------------------------------
     def predict(self, u: np.ndarray, dt: float, q_density: np.ndarray | None = None) -> None:
         """x_pred = f(x, u, dt); P_pred = F P F^T + diag(q) dt."""
         F = self.F
-        self.model.fill_jacobian_f(F, self.x, u, dt)
-        self.x_pred = self.model.f(self.x, u, dt)
+        self.x_pred = self.model.f_and_jacobian(F, self.x, u, dt)
         q = self.q_density if q_density is None else q_density
         P = F @ self.P @ F.T
         P.flat[:: N_STATE + 1] += q * dt
@@ -78,39 +78,52 @@ class Ekf:
         y_pred = H @ xp
         self.y_pred = y_pred
         r_full = y - y_pred
-        # per-channel innovation variance S_ii = (H P H^T)_ii + R_ii (for gating and normalising)
-        HP = H @ Pp
-        s_diag = np.einsum("ij,ij->i", HP, H) + self.r_var
+        HP = H @ Pp                                   # (m, n)
+        S_full = HP @ H.T + self.R                    # innovation covariance of all channels
+        s_diag = S_full.diagonal()
         innovation = np.where(valid, r_full, np.nan)
         normalized = innovation / np.sqrt(s_diag)
-        over = np.abs(normalized) > self.gate_sigma  # NaN compares False
-        run = np.where(over, self._gate_run + 1, 0)
-        gated = over & (run <= self.gate_max_consecutive)
-        self._gate_run = np.where(gated, run, 0)
-        used = valid & ~gated
-        self.innovation, self.normalized, self.gated, self.used = innovation, normalized, gated, used
-        idx = np.flatnonzero(used)
-        m = idx.size
+        # gate per channel (Python loop over 5 channels: cheaper than vector bookkeeping)
+        gated = self.gated = np.zeros(N_MEAS, bool)
+        used = self.used = np.zeros(N_MEAS, bool)
+        run = self._gate_run
+        valid_l, norm_l = valid.tolist(), normalized.tolist()
+        for i in range(N_MEAS):
+            if not valid_l[i]:
+                run[i] = 0
+                continue
+            if abs(norm_l[i]) > self.gate_sigma:
+                run[i] += 1
+                if run[i] <= self.gate_max_consecutive:
+                    gated[i] = True
+                    continue
+            run[i] = 0
+            used[i] = True
+        self.innovation, self.normalized = innovation, normalized
+        m = int(np.count_nonzero(used))
         self.dof = m
         if m == 0:
             self.x, self.P, self.nis = xp, Pp, 0.0
             return
-        Ha = H[idx]
-        ra = r_full[idx]
-        Ra = self.R[np.ix_(idx, idx)]
-        PHt = HP[idx].T                       # P H_a^T  (P symmetric)
-        S = Ha @ PHt + Ra
-        L = np.linalg.cholesky(S)
-        # K = P H^T S^-1  ->  K^T = S^-1 H P  (two triangular solves with L)
-        Linv = np.linalg.inv(L)               # m <= 5: explicit inverse of a triangle is cheap
-        Sinv = Linv.T @ Linv
-        K = PHt @ Sinv
+        if m == N_MEAS:
+            Ha, ra, HPa, S, ra_var = H, r_full, HP, S_full, self.r_var
+        else:
+            idx = np.flatnonzero(used)
+            Ha, ra, HPa, ra_var = H[idx], r_full[idx], HP[idx], self.r_var[idx]
+            S = S_full[idx][:, idx]
+        # one Cholesky solve S [K^T | w] = [H P | r]: K^T = S^-1 H P, w = S^-1 r
+        rhs = np.empty((m, N_STATE + 1))
+        rhs[:, :N_STATE] = HPa
+        rhs[:, N_STATE] = ra
+        _, sol, info = dposv(S, rhs, lower=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
+        K = sol[:, :N_STATE].T                        # P H^T S^-1
         self.K = K
         self.x = xp + K @ ra
         IKH = self._I - K @ Ha
-        self.P = IKH @ Pp @ IKH.T + K @ Ra @ K.T
-        w = Linv @ ra
-        self.nis = float(w @ w)
+        self.P = IKH @ Pp @ IKH.T + (K * ra_var) @ K.T      # Joseph form, R diagonal
+        self.nis = float(ra @ sol[:, N_STATE])
 
     def step(self, t: float, y: np.ndarray, valid: np.ndarray, u: np.ndarray,
              q_density: np.ndarray | None = None) -> None:

@@ -190,6 +190,31 @@ class ApuModel:
         F[IV, IN] = gv * 2.0 * p.v2 * nr * dnr
         F[IV, IDV] = gv
 
+    def f_and_jacobian(self, F: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """x_{k+1} = f(x, u, dt), and F = df/dx written into F, in one pass of scalar arithmetic
+        (the EKF's hot path; `f` and `jacobian_f` are the readable versions and the tests hold
+        the three to each other)."""
+        self.fill_jacobian_f(F, x, u, dt)
+        p = self.p
+        n, w = x[IN], x[IW]
+        nr = n / p.n_ref
+        if nr < p.nr_min:
+            nr = p.nr_min
+        pr = u[U_PAMB] / P_STD
+        out = x.copy()
+        # F's diagonal of the physical block holds e_j; s_j + (x_j - s_j) e_j
+        sn = u[U_SP] * (1.0 - x[IA])
+        st = u[U_TIN] + p.e0 + p.e1 * w / (nr * pr) + x[IDT]
+        sp = p.p0 + p.p1 * nr + p.p2 * nr * nr + x[IDP]
+        sw = (1.0 + x[IETA]) * (p.w0 + p.w1 * u[U_CMD])
+        sv = p.v0 + p.v2 * nr * nr + x[IDV]
+        out[IN] = sn + (n - sn) * F[IN, IN]
+        out[IT] = st + (x[IT] - st) * F[IT, IT]
+        out[IP] = sp + (x[IP] - sp) * F[IP, IP]
+        out[IW] = sw + (w - sw) * F[IW, IW]
+        out[IV] = sv + (x[IV] - sv) * F[IV, IV]
+        return out
+
     # -- h and H ------------------------------------------------------------------------------
     def h(self, x: np.ndarray) -> np.ndarray:
         """y = h(x) = [N + bN, T, P, W, V]."""
