@@ -94,7 +94,7 @@ def run_messagesync(path: Path, channel: str, pool: LatenessStats) -> None:
 
 
 def run(quick: bool = False) -> list[Figure]:
-    duration, rounds = (2.0, 1) if quick else (3.0, 3)
+    duration, rounds = (2.0, 1) if quick else (1.5, 6)
     ours, base = LatenessStats(), LatenessStats()
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "ecu.log"
