@@ -151,9 +151,9 @@ class Diagnoser:
         self.stuck_log_lr = float(cc["stuck_log_lr"])
         self.u = np.asarray(ec["u_default"], float).copy()
         self._initialised = np.zeros(5, bool)
-        self._last_y = np.full(5, np.nan)
-        self._repeat = np.zeros(5, int)
-        self._last_valid_t = np.full(5, np.nan)
+        self._last_y: list = [None] * 5
+        self._repeat = [0] * 5
+        self._last_valid_t: list = [None] * 5
         self._t_prev: float | None = None
         self._extra = np.zeros(len(HYPOTHESES))
         self._sensor_idx = H_INDEX["sensor_fault"]
@@ -177,15 +177,24 @@ class Diagnoser:
         uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
         self.u[uv] = np.asarray(m.u, float)[uv]          # hold the last valid input
         u = self.u
-        # data quality: exact repeats (stuck sensor) and long invalidity
-        same = valid & (y == self._last_y)
-        self._repeat = np.where(same, self._repeat + 1, 0)
-        self._last_y = np.where(valid, y, self._last_y)
-        stuck = self._repeat >= self.stuck_samples
-        self._last_valid_t[valid] = t
-        never = np.isnan(self._last_valid_t)
-        long_invalid = ~valid & ~never & (t - np.nan_to_num(self._last_valid_t) > self.invalid_timeout_s)
-        use = valid & ~stuck
+        # data quality: exact repeats (stuck sensor) and long invalidity (5 channels: plain Python)
+        yl, vl = y.tolist(), valid.tolist()
+        last, rep, lvt = self._last_y, self._repeat, self._last_valid_t
+        stuck_l, long_invalid, use_l = [False] * 5, False, [False] * 5
+        for i in range(5):
+            if vl[i]:
+                rep[i] = rep[i] + 1 if yl[i] == last[i] else 0
+                last[i] = yl[i]
+                lvt[i] = t
+                stuck_l[i] = rep[i] >= self.stuck_samples
+                use_l[i] = not stuck_l[i]
+            else:
+                rep[i] = 0
+                if lvt[i] is not None and t - lvt[i] > self.invalid_timeout_s:
+                    long_invalid = True
+        stuck = np.array(stuck_l)
+        any_stuck = any(stuck_l)
+        use = np.array(use_l)
         if not self._initialised.all():
             self._initialise_channels(y, use)
         dt = 0.0 if self._t_prev is None else t - self._t_prev
@@ -196,7 +205,7 @@ class Diagnoser:
         post_prev_healthy = float(self.classifier.posterior[0])
         s = self.signature.step(t, max(dt, 0.0), x, u, post_prev_healthy)
         extra = self._extra
-        extra[self._sensor_idx] = self.stuck_log_lr if stuck.any() else 0.0
+        extra[self._sensor_idx] = self.stuck_log_lr if any_stuck else 0.0
         post = self.classifier.step(s, extra)
         if self.rule == "threshold":
             k = self.classifier.decide_threshold(self.beta)
@@ -205,7 +214,7 @@ class Diagnoser:
         else:
             k = self.classifier.decide_risk()
         decision = HYPOTHESES[k]
-        dq_ok = not (stuck.any() or long_invalid.any())
+        dq_ok = not (any_stuck or long_invalid)
         events: list[FaultEvent] = self.alarms.step(t, decision, post, dq_ok)
         kmap = int(np.argmax(post))
         ekf = self.ekf
