@@ -1,0 +1,281 @@
+"""A scenario: one APU cycle on the bench ECU, with or without a fault, as CAN frames plus ground truth.
+
+    from sim.scenario import Scenario, run_scenario, iter_scenario, random_scenario
+    sc = Scenario(duration_s=150, seed=7, fault="egt_overtemp", onset_s=60, magnitude=40)
+    res = run_scenario(sc)        # res.frames (can.Message, time order), res.truth (dicts), res.labels
+    for kind, obj in iter_scenario(sc): ...   # ("frame", can.Message) / ("truth", dict), time order
+
+Randomness: the seed feeds independent streams (numpy SeedSequence children) for the profile, the
+unit-to-unit spread, the sensor noise, the fault's default draws, the timestamp jitter and the frame
+loss. So a faulty run and the same-seed healthy run share profile, unit and noise; jitter or loss do
+not change the noise; the same scenario gives the same frames byte for byte.
+
+Loop: the ECU task runs every 10 ms (control, then the frames due at this tick, sampled from the
+state at the tick); the plant integrates at `plant_dt_s` (5 ms) in between.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Iterator
+
+import can
+import numpy as np
+
+from gateway.contract import FAULTS
+from gateway.errors import UsageError
+from sim.control import EngineControl
+from sim.ecu import TICK_S, EcuFrameEncoder
+from sim.faults import FaultSpec, PlantFaults, check_fault, draw_fault
+from sim.plant import ApuPlant, draw_unit, load_apu_type
+from sim.profiles import Profile, draw_profile
+from sim.sensors import SensorBank
+
+DEFAULT_DURATION_S = 150.0
+_STREAMS = ("profile", "unit", "noise", "fault", "jitter", "drop")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything that defines a run. Fault fields left None are drawn from the seed (incipient ranges)."""
+
+    duration_s: float = DEFAULT_DURATION_S
+    seed: int = 0
+    fault: str | None = None          # None/"healthy" or one of gateway.contract.FAULTS
+    onset_s: float | None = None
+    ramp_s: float | None = None
+    magnitude: float | None = None
+    sensor: str | None = None         # sensor_fault: rotor_speed | egt | oil_pressure | fuel_flow | vibration
+    kind: str | None = None           # sensor_fault: bias | drift | stuck
+    mismatch: float = 0.03            # unit-to-unit spread (sigma of the parameter scale), fraction
+    noise_scale: float = 1.0          # multiplies every sensor noise sigma (0 = noise-free readings)
+    jitter_ms: float = 0.0            # Gaussian timestamp jitter (sigma), ms; clipped at 3 sigma, order kept per id
+    drop_rate: float = 0.0            # probability that a frame is lost on the bus
+    t0: float = 0.0                   # timestamp of the first frame, s
+    apu_type: str = "apu131"          # sim/types/NAME.toml, or a path
+    plant_dt_s: float = 0.005         # plant integration step, s (2-5 ms)
+    channel: str | None = None        # can.Message.channel of the frames
+    profile: Profile | None = None    # None: drawn from the seed
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+def validate(sc: Scenario) -> None:
+    """UsageError naming the option for a value out of range."""
+    def bad(opt: str, v: Any, what: str) -> None:
+        raise UsageError(f"{opt} {v}: {what}")
+    if not (math.isfinite(sc.duration_s) and 1.0 <= sc.duration_s <= 86400.0):
+        bad("--duration", sc.duration_s, "must be 1..86400 s")
+    if not (0.0 <= sc.mismatch <= 0.2):
+        bad("--mismatch", sc.mismatch, "must be a fraction 0..0.2")
+    if not (0.0 <= sc.noise_scale <= 100.0):
+        bad("--noise-scale", sc.noise_scale, "must be 0..100")
+    if not (0.0 <= sc.jitter_ms <= 100.0):
+        bad("--jitter-ms", sc.jitter_ms, "must be 0..100 ms")
+    if not (0.0 <= sc.drop_rate < 1.0):
+        bad("--drop-rate", sc.drop_rate, "must be a probability 0 <= p < 1")
+    if not (0.002 - 1e-12 <= sc.plant_dt_s <= 0.005 + 1e-12) or abs(TICK_S / sc.plant_dt_s - round(TICK_S / sc.plant_dt_s)) > 1e-9:
+        bad("plant_dt_s", sc.plant_dt_s, "must divide 10 ms and be 2..5 ms")
+    if not isinstance(sc.seed, (int, np.integer)) or sc.seed < 0:
+        bad("--seed", sc.seed, "must be an integer >= 0")
+    if sc.fault not in (None, "healthy"):
+        check_fault(sc.fault, sc.sensor if sc.sensor is not None else "rotor_speed",
+                    sc.kind if sc.kind is not None else "bias", sc.ramp_s or 0.0, sc.onset_s or 0.0)
+        if sc.fault == "sensor_fault" and sc.sensor is not None:
+            check_fault(sc.fault, sc.sensor, sc.kind or "bias")
+        if sc.fault == "sensor_fault" and sc.kind is not None:
+            check_fault(sc.fault, sc.sensor or "rotor_speed", sc.kind)
+        if sc.onset_s is not None and sc.onset_s > sc.duration_s:
+            bad("--onset", sc.onset_s, f"is after the end of the run ({sc.duration_s} s)")
+    if sc.magnitude is not None and not math.isfinite(sc.magnitude):
+        bad("--magnitude", sc.magnitude, "must be a finite number")
+
+
+def _streams(seed: int) -> dict[str, np.random.Generator]:
+    children = np.random.SeedSequence(int(seed)).spawn(len(_STREAMS))
+    return {n: np.random.Generator(np.random.PCG64(c)) for n, c in zip(_STREAMS, children)}
+
+
+def fault_spec(sc: Scenario) -> FaultSpec | None:
+    """The scenario's fault with its missing fields drawn from the seed's fault stream."""
+    if sc.fault in (None, "healthy"):
+        return None
+    return draw_fault(sc.fault, _streams(sc.seed)["fault"], sc.duration_s, onset_s=sc.onset_s, ramp_s=sc.ramp_s,
+                      magnitude=sc.magnitude, sensor=sc.sensor, kind=sc.kind)
+
+
+def resolve(sc: Scenario) -> Scenario:
+    """The same scenario with every drawn quantity written out (fault fields and profile)."""
+    spec = fault_spec(sc)
+    prof = sc.profile or draw_profile(_streams(sc.seed)["profile"], sc.duration_s)
+    if spec is None:
+        return replace(sc, fault=None, profile=prof)
+    return replace(sc, onset_s=spec.onset_s, ramp_s=spec.ramp_s, magnitude=spec.magnitude, sensor=spec.sensor,
+                   kind=spec.kind, profile=prof)
+
+
+def random_scenario(rng: np.random.Generator | int | None = None, fault: str | None = None,
+                    duration_s: float = DEFAULT_DURATION_S, **overrides: Any) -> Scenario:
+    """A scenario with a random seed (hence profile, unit, noise) and, for a fault, random onset/ramp/magnitude.
+
+    rng: a numpy Generator, or an int seed for one; fault: None/"healthy", a fault name, or "random"
+    (one of FAULTS). Onsets fall in 25-70 % of the duration after the start (hung_start: 0); magnitudes
+    in the incipient ranges of sim.faults.MAGNITUDE_RANGES. `overrides` set any other Scenario field.
+    """
+    if not isinstance(rng, np.random.Generator):
+        rng = np.random.default_rng(rng)
+    seed = int(rng.integers(0, 2**31 - 1))
+    if fault == "random":
+        fault = FAULTS[int(rng.integers(len(FAULTS)))]
+    if fault in (None, "healthy"):
+        return resolve(Scenario(duration_s=duration_s, seed=seed, **overrides))
+    spec = draw_fault(fault, rng, duration_s, sensor=overrides.pop("sensor", None), kind=overrides.pop("kind", None))
+    sc = Scenario(duration_s=duration_s, seed=seed, fault=fault, onset_s=spec.onset_s, ramp_s=spec.ramp_s,
+                  magnitude=spec.magnitude, sensor=spec.sensor, kind=spec.kind, **overrides)
+    return resolve(sc)
+
+
+@dataclass
+class ScenarioResult:
+    frames: list[can.Message] = field(default_factory=list)
+    truth: list[dict] = field(default_factory=list)
+    labels: dict = field(default_factory=dict)
+
+
+class ScenarioRun:
+    """Iterate over a scenario's frames and truth in time order; `labels` is complete once iterated."""
+
+    def __init__(self, sc: Scenario, dbc_path=None) -> None:
+        self.scenario = resolve(sc)
+        self.dbc_path = dbc_path
+        self.labels = self._labels(None)
+
+    def _labels(self, start_complete: float | None) -> dict:
+        sc = self.scenario
+        return {
+            "t": sc.t0, "fault": sc.fault or "healthy", "onset_s": sc.onset_s, "ramp_s": sc.ramp_s,
+            "magnitude": sc.magnitude, "sensor": sc.sensor, "kind": sc.kind, "seed": int(sc.seed),
+            "mismatch": sc.mismatch, "noise_scale": sc.noise_scale, "duration_s": sc.duration_s,
+            "jitter_ms": sc.jitter_ms, "drop_rate": sc.drop_rate, "apu_type": sc.apu_type, "t0": sc.t0,
+            "profile": sc.profile.as_dict() if sc.profile else None,
+            "start_complete_s": start_complete,
+        }
+
+    def __iter__(self) -> Iterator[tuple[str, Any]]:
+        sc = self.scenario
+        rs = _streams(sc.seed)
+        apu_type = load_apu_type(sc.apu_type)
+        unit = draw_unit(apu_type, sc.mismatch, rs["unit"])
+        prof: Profile = sc.profile  # type: ignore[assignment]
+        plant = ApuPlant(unit, prof.inlet_temp_k, prof.ambient_pressure_kpa)
+        # the ECU's software knows the type's nominal drag, not this unit's
+        nominal = ApuPlant(apu_type, prof.inlet_temp_k, prof.ambient_pressure_kpa)
+        ctrl = EngineControl(apu_type, prof, nominal.nominal_drag_nm)
+        spec = fault_spec(sc)
+        pf = PlantFaults(spec, float(unit["egt"]["far_gain_k"]), plant.full_power_far())
+        enc = EcuFrameEncoder(self.dbc_path, sc.channel)
+        n_ticks = int(round(sc.duration_s / TICK_S))
+        per = {n: m.period_ticks for n, m in enc.msgs.items()}
+        counts = {
+            "rotor_speed": n_ticks // per["APU_EngineData1"] + 1, "egt": n_ticks // per["APU_EngineData1"] + 1,
+            "fuel_flow": n_ticks // per["APU_EngineData1"] + 1,
+            "oil_pressure": n_ticks // per["APU_EngineData2"] + 1, "oil_temp": n_ticks // per["APU_EngineData2"] + 1,
+            "vibration": n_ticks // per["APU_EngineData2"] + 1,
+            "inlet_temp": n_ticks // per["APU_Ambient"] + 1, "ambient_pressure": n_ticks // per["APU_Ambient"] + 1,
+        }
+        sensors = SensorBank(apu_type, counts, rs["noise"], sc.noise_scale, spec)
+        rd = sensors.read
+        sub = int(round(TICK_S / sc.plant_dt_s))
+        dt = sc.plant_dt_s
+        rated = plant.rated_rpm
+        fuel_full = float(apu_type["ecu"]["fuel_command_full_kgh"])
+        jitter = sc.jitter_ms / 1000.0
+        jit_rng, drop_rng = rs["jitter"], rs["drop"]
+        jit_clip = 3.0 * jitter
+        drop = sc.drop_rate
+        last_ts = {n: -math.inf for n in enc.names}
+        heap: list[tuple[float, int, str, Any]] = []
+        seq = 0
+        s = plant.state
+        t0 = sc.t0
+        is_hung = spec is not None and spec.name == "hung_start"
+        due_tab = {k: enc.due(k) for k in range(max(per.values()) * 10)}   # periods divide this
+        cyc = max(per.values()) * 10
+        for k in range(n_ticks + 1):
+            t = k * TICK_S
+            o = ctrl.tick(t, s.s_speed)
+            if is_hung:
+                level = 1.0 if ctrl.start_complete_s is None else 0.0
+            else:
+                level = spec.level(t) if spec is not None else 0.0
+            fx = pf.effects(level)
+            tt = t0 + t
+            for name in due_tab[k % cyc]:
+                if name == "APU_EngineData1":
+                    vals = {"RotorSpeed": rd("rotor_speed", s.s_speed * rated, t), "EGT": rd("egt", s.s_egt, t),
+                            "FuelFlow": rd("fuel_flow", s.s_fuel_flow, t)}
+                elif name == "APU_EngineData2":
+                    vals = {"OilPressure": rd("oil_pressure", s.s_oil_pressure, t),
+                            "OilTemp": rd("oil_temp", s.s_oil_temp, t), "Vibration": rd("vibration", s.vibration, t)}
+                elif name == "APU_Control":
+                    vals = {"Mode": o.mode, "StarterOn": 1 if o.starter_on else 0, "SpeedSetpoint": o.speed_setpoint_rpm,
+                            "FuelCommand": o.fuel_cmd_kgh / fuel_full * 100.0, "GeneratorLoad": o.generator_kw,
+                            "BleedDemand": o.bleed_pct}
+                else:
+                    vals = {"InletTemp": rd("inlet_temp", prof.inlet_temp_k, t),
+                            "AmbientPressure": rd("ambient_pressure", prof.ambient_pressure_kpa, t)}
+                msg = enc.frame(name, tt + enc.msgs[name].offset_s, vals)
+                if drop and drop_rng.random() < drop:
+                    continue
+                if jitter:
+                    j = float(jit_rng.normal(0.0, jitter))
+                    j = jit_clip if j > jit_clip else (-jit_clip if j < -jit_clip else j)
+                    ts = msg.timestamp + j
+                    if ts <= last_ts[name]:
+                        ts = last_ts[name] + 1e-6
+                    last_ts[name] = msg.timestamp = ts
+                heapq.heappush(heap, (msg.timestamp, seq, "frame", msg))
+                seq += 1
+            truth = {"t": tt, "rotor_speed": s.n * rated, "egt": s.egt, "oil_pressure": s.oil_pressure,
+                     "fuel_flow": s.fuel_flow, "vibration": s.vibration, "oil_temp": s.oil_temp,
+                     "fault_level": level, "mode": o.mode}
+            heapq.heappush(heap, (tt, seq, "truth", truth))
+            seq += 1
+            horizon = tt + TICK_S - jit_clip
+            while heap and heap[0][0] < horizon:
+                item = heapq.heappop(heap)
+                yield item[2], item[3]
+            if k < n_ticks:
+                for _ in range(sub):
+                    plant.step(dt, o.fuel_cmd_kgh, o.starter_cmd_nm, o.generator_kw, o.bleed_pct, fx)
+        while heap:
+            item = heapq.heappop(heap)
+            yield item[2], item[3]
+        self.labels = self._labels(ctrl.start_complete_s)
+
+
+def iter_scenario(sc: Scenario, dbc_path=None) -> Iterator[tuple[str, Any]]:
+    """("frame", can.Message) and ("truth", dict) in time order (streaming form of run_scenario)."""
+    return iter(ScenarioRun(sc, dbc_path))
+
+
+def run_scenario(sc: Scenario, dbc_path=None) -> ScenarioResult:
+    run = ScenarioRun(sc, dbc_path)
+    res = ScenarioResult()
+    fr, tr = res.frames.append, res.truth.append
+    for kind, obj in run:
+        if kind == "frame":
+            fr(obj)
+        else:
+            tr(obj)
+    res.labels = run.labels
+    return res
+
+
+def scenario_dict(sc: Scenario) -> dict:
+    d = asdict(sc)
+    d["profile"] = sc.profile.as_dict() if sc.profile else None
+    return d
