@@ -28,7 +28,7 @@ from typing import Any
 import can
 
 from gateway.codec.e2e import counter_gap, crc_ok
-from gateway.contract import (AUXILIARY, HEALTH_STATES, HYPOTHESES, INPUTS, MEASURED, cycle_time_s, e2e_data_id,
+from gateway.contract import (AUXILIARY, HYPOTHESES, INPUTS, MEASURED, cycle_time_s, e2e_data_id,
                               load_database)
 from gateway.monitor.j1939 import PGN_DM1, BamAssembler, Dtc, parse_dm1, pgn_of
 
@@ -49,6 +49,7 @@ class MessageStats:
     last_t: float | None = None
     times: deque = field(default_factory=lambda: deque(maxlen=4096))
     last_counter: int | None = None
+    pages: int = 1           # multiplexed pages sent each cycle (nominal rate = pages / cycle)
 
     def rate(self, now: float, window_s: float) -> float:
         """Frames per second over the last window_s: (n - 1) / (t_n - t_1) of the frames in it."""
@@ -96,6 +97,8 @@ class MonitorState:
         st = self.messages.get(name)
         if st is None:
             st = self.messages[name] = MessageStats(name, arbitration_id, cycle_s)
+            m = self._message_named(name)
+            st.pages = _pages(m) if m is not None else 1
         st.count += 1
         st.last_t = t
         st.times.append(t)
@@ -223,6 +226,12 @@ class MonitorState:
                 return self.signals[msg][sig]
         raise KeyError(name)
 
+    def _message_named(self, name: str):
+        try:
+            return self.db.get_message_by_name(name)
+        except KeyError:
+            return None
+
     def _choice(self, msg: str, sig: str, v: Any) -> str:
         if v is None:
             return "n/a"
@@ -307,7 +316,7 @@ class MonitorState:
         L.append(_rule("Frames", width))
         L.append(f"  {'message':<22}{'id':>11}{'count':>9}{'fps':>9}{'nominal':>9}{'age s':>8}")
         for st in sorted(self.messages.values(), key=lambda s: s.arbitration_id):
-            nominal = f"{1 / st.cycle_s:.1f}" if st.cycle_s else "-"
+            nominal = f"{st.pages / st.cycle_s:.1f}" if st.cycle_s else "-"
             age = f"{now - st.last_t:.2f}" if now is not None and st.last_t is not None else "-"
             L.append(f"  {st.name:<22}{'0x%X' % st.arbitration_id:>11}{st.count:>9}"
                      f"{st.rate(now if now is not None else 0.0, self.rate_window_s):>9.1f}{nominal:>9}{age:>8}")
@@ -335,6 +344,15 @@ class MonitorState:
             if st is not None and st.cycle_s and now - st.last_t > 3 * st.cycle_s:
                 stale.append(n)
         return f"   (STALE: {', '.join(stale)})" if stale else ""
+
+
+def _pages(m) -> int:
+    """Number of multiplexer values (pages) of a multiplexed message, 1 otherwise."""
+    ids = set()
+    for sig in m.signals:
+        if sig.multiplexer_ids:
+            ids.update(sig.multiplexer_ids)
+    return max(1, len(ids))
 
 
 def _default_catalogue():

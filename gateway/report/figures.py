@@ -227,7 +227,8 @@ def plot_nis(innovations: Sequence[Mapping], path: str | os.PathLike, alpha: flo
     ax.set_xlabel("time (s)")
     ax.set_ylabel("NIS")
     ax.grid(True, alpha=0.3, which="both")
-    ax.legend(loc="upper right", fontsize=8)
+    if len(t):
+        ax.legend(loc="upper right", fontsize=8)
     return _save(fig, path)
 
 
