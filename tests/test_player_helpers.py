@@ -63,4 +63,5 @@ def recorded_scenario(duration_s: float, dbc_path: str | Path | None = None) -> 
         from sim.scenario import Scenario, run_scenario
     except ImportError:
         return ecu_frames(duration_s, dbc_path=dbc_path)
-    return list(run_scenario(Scenario(duration_s=duration_s, seed=7)).frames)
+    frames = list(run_scenario(Scenario(duration_s=max(duration_s, 1.0), seed=7)).frames)  # it runs >= 1 s
+    return [m for m in frames if m.timestamp - frames[0].timestamp < duration_s]

@@ -42,7 +42,8 @@ def test_play_onto_vcan0_decodes_to_the_recorded_values(tmp_dir, dbc_path, vcan_
     assert f"played {len(frames)} of {len(frames)} frames" in out
     assert len(lines) == len(frames), f"candump saw {len(lines)} of {len(frames)} frames"
 
-    decoded = can_utils.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(dbc_path)],
+    decoded = can_utils.run([sys.executable, "-m", "cantools", "decode", "--single-line",
+                             "--no-decode-choices", str(dbc_path)],
                             input="\n".join(lines) + "\n", timeout=120).stdout.splitlines()
     db = load_database(dbc_path)
     assert len(decoded) == len(frames)
