@@ -196,7 +196,7 @@ class ApuPlant:
         return self.wf_full / 3600.0 / self.m100
 
     def nominal_drag_nm(self, n: float) -> float:
-        """Compressor and friction torque at speed n in this ambient (the start converter's assist schedule)."""
+        """Smooth compressor and friction torque at speed n in this plant's ambient (no start bump)."""
         return self.tc100 * n * n * self.density + self.t_coul + self.t_visc * n
 
     # ----------------------------------------------------------------- dynamics

@@ -32,7 +32,7 @@ PROFILE_LIMITS = {
     "bleed_steps": (1, 2),
     "cooldown_s": (10.0, 20.0),
     "shutdown_before_end_s": (18.0, 25.0),
-    "first_load_s": 36.0,      # no load demand before this time (the start takes ~30 s)
+    "first_load_s": 38.0,      # no load demand before this time (the start takes ~33 s)
 }
 # Shorter cycles than this have no cool-down and shutdown (start, run and load steps only).
 MIN_FULL_CYCLE_S = 90.0

@@ -171,8 +171,9 @@ class ScenarioRun:
         unit = draw_unit(apu_type, sc.mismatch, rs["unit"])
         prof: Profile = sc.profile  # type: ignore[assignment]
         plant = ApuPlant(unit, prof.inlet_temp_k, prof.ambient_pressure_kpa)
-        # the ECU's software knows the type's nominal drag, not this unit's
-        nominal = ApuPlant(apu_type, prof.inlet_temp_k, prof.ambient_pressure_kpa)
+        # the start converter's assist schedule: the type's nominal drag at ISA (not this unit's, not
+        # corrected for ambient: an electric starter does not weaken in thin air)
+        nominal = ApuPlant(apu_type)
         ctrl = EngineControl(apu_type, prof, nominal.nominal_drag_nm)
         spec = fault_spec(sc)
         pf = PlantFaults(spec, float(unit["egt"]["far_gain_k"]), plant.full_power_far())
