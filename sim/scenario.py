@@ -67,8 +67,8 @@ def validate(sc: Scenario) -> None:
     """UsageError naming the option for a value out of range."""
     def bad(opt: str, v: Any, what: str) -> None:
         raise UsageError(f"{opt} {v}: {what}")
-    if not (math.isfinite(sc.duration_s) and 1.0 <= sc.duration_s <= 86400.0):
-        bad("--duration", sc.duration_s, "must be 1..86400 s")
+    if not (math.isfinite(sc.duration_s) and 0.1 <= sc.duration_s <= 86400.0):
+        bad("--duration", sc.duration_s, "must be 0.1..86400 s")
     if not (0.0 <= sc.mismatch <= 0.2):
         bad("--mismatch", sc.mismatch, "must be a fraction 0..0.2")
     if not (0.0 <= sc.noise_scale <= 100.0):
