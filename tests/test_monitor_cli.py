@@ -69,3 +69,52 @@ def test_monitor_bad_usage_exits_2(virtual_channel, capsys):
     assert main(["monitor", "-i", "nosuchbus", "-c", "x", "--once", "0.1"]) == 2
     assert "unknown interface" in capsys.readouterr().err
     assert main(["monitor", "-i", "virtual", "-c", virtual_channel, "--dbc", "/nonexistent.dbc", "--once", "1"]) == 2
+
+
+def test_monitor_full_screen_on_a_terminal_quits_with_q(virtual_channel):
+    """On a terminal (a pty here) the monitor draws with curses and `q` ends it with exit status 0."""
+    import os
+    import select
+    import sys
+    import time
+
+    pty = __import__("pytest").importorskip("pty")
+    pid, fd = pty.fork()
+    if pid == 0:  # child: the monitor on a terminal
+        os.environ["TERM"] = "xterm"
+        os.execv(sys.executable, [sys.executable, "-m", "gateway", "monitor", "-i", "virtual", "-c", virtual_channel])
+    screen = b""
+
+    def read_until(marker: bytes, limit_s: float) -> bool:
+        nonlocal screen
+        end = time.monotonic() + limit_s
+        while time.monotonic() < end:
+            if marker in screen:
+                return True
+            r, _, _ = select.select([fd], [], [], 0.1)
+            if r:
+                try:
+                    screen += os.read(fd, 65536)
+                except OSError:
+                    return marker in screen
+        return marker in screen
+
+    try:
+        assert read_until(b"q: quit", 20.0), screen[-500:]
+        os.write(fd, b"q")
+        end = time.monotonic() + 20.0
+        status = None
+        while time.monotonic() < end:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            read_until(b"\x00never", 0.1)  # keep draining the pty
+        assert status is not None and os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+    finally:
+        try:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+        except (ProcessLookupError, ChildProcessError):
+            pass
+        os.close(fd)
+    assert b"apugw monitor" in screen and b"no GW_HealthStatus received" in screen

@@ -121,20 +121,25 @@ def _is_png(path: Path) -> tuple[int, int]:
     return w, h
 
 
-def test_figures_are_real_pngs(sim_log, tmp_path):
-    r = build_report(sim_log["path"], tmp_path / "out", beta=0.95)
+@pytest.fixture(scope="module")
+def report(sim_log, tmp_path_factory):
+    return build_report(sim_log["path"], tmp_path_factory.mktemp("out"), beta=0.95)
+
+
+def test_figures_are_real_pngs(report):
+    r = report
     names = set(r["figures"])
     assert set(MEASURED_NAMES) <= names and {"posteriors", "nis", "start"} <= names
     for name, p in r["figures"].items():
         p = Path(p)
-        assert p.parent == tmp_path / "out"
+        assert p.parent == Path(r["summary"]).parent
         w, h = _is_png(p)
         assert w >= 500 and h >= 300
         assert p.stat().st_size > 10_000, f"{name}: {p.stat().st_size} bytes: too small to hold a plot"
 
 
-def test_summary_holds_the_computed_numbers(sim_log, tmp_path):
-    r = build_report(sim_log["path"], tmp_path / "out", beta=0.95)
+def test_summary_holds_the_computed_numbers(sim_log, report):
+    r = report
     text = Path(r["summary"]).read_text()
     # duration and the last /gateway/stats
     assert f"{(N - 1) * DT:.2f} s ({N} measurement vectors)" in text

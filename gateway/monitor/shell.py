@@ -60,12 +60,16 @@ def run_curses(bus: can.BusABC, state: MonitorState, refresh_s: float = 0.25) ->
             drain(bus, state, time.monotonic() + refresh_s)
             rows, cols = scr.getmaxyx()
             scr.erase()
-            lines = state.render(cols - 1) + ["", "q: quit"]
-            for i, line in enumerate(lines[: rows - 1]):
-                try:
+            lines = state.render(cols - 1)
+            shown = lines[: max(0, rows - 2)]
+            hint = "q: quit" + (f"   ({len(lines) - len(shown)} more lines: enlarge the terminal)"
+                                if len(shown) < len(lines) else "")
+            try:
+                for i, line in enumerate(shown):
                     scr.addnstr(i, 0, line, cols - 1, curses.A_BOLD if line.startswith("--") else 0)
-                except curses.error:
-                    pass
+                scr.addnstr(rows - 1, 0, hint, cols - 1, curses.A_REVERSE)  # always visible
+            except curses.error:
+                pass  # a terminal too small to hold even that
             scr.refresh()
             ch = scr.getch()
             if ch in (ord("q"), ord("Q"), 27):
