@@ -118,3 +118,24 @@ def test_monitor_full_screen_on_a_terminal_quits_with_q(virtual_channel):
             pass
         os.close(fd)
     assert b"apugw monitor" in screen and b"no GW_HealthStatus received" in screen
+
+
+def test_monitor_plain_snapshots_when_stdout_is_a_pipe(virtual_channel):
+    """Not a terminal: a plain snapshot every --interval; SIGINT ends it with status 0."""
+    import signal
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "gateway", "monitor", "-i", "virtual", "-c", virtual_channel,
+                          "--interval", "0.2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = [p.stdout.readline() for _ in range(3)]
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=20)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert first[0].startswith("apugw monitor") and "(no frames yet)" in first[0]
+    assert first[1].startswith("-- APU (ECU frames)")
+    assert p.returncode == 0, err

@@ -249,8 +249,8 @@ class MonitorState:
         L: list[str] = []
         errors = sum(self.errors.values())
         span = (self.last_t - self.first_t) if self.frames and self.last_t is not None else 0.0
-        L.append(f"apugw monitor{'  ' + self.channel if self.channel else ''}  frames {self.frames}"
-                 f"  errors {errors}  over {span:.1f} s" + ("" if self.frames else "  (no frames yet)"))
+        L.append(f"apugw monitor  frames {self.frames}" + ("" if self.frames else " (no frames yet)")
+                 + f"  errors {errors}  over {span:.1f} s" + (f"  on {self.channel}" if self.channel else ""))
 
         L.append(_rule("APU (ECU frames)", width))
         ctl = self.signals.get("APU_Control", {})
