@@ -115,7 +115,7 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
     from gateway.contract import load_database
     from gateway.evaluation.rmse import rmse_table
     from gateway.pipeline import CollectingSink, Pipeline
-    from sim.scenario import iter_scenario, random_scenario
+    from sim.scenario import ScenarioRun, random_scenario
 
     db = load_database()
     sc = random_scenario(spec.seed, fault=spec.fault, duration_s=p.duration_s, mismatch=p.mismatch,
@@ -123,7 +123,8 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
     topics = {"/apu/measurement", "/apu/estimate"} | ({"/apu/posterior"} if traces else set())
     sink = CollectingSink(keep_frames=False, topics=topics)
     pipe = Pipeline(db, cfg, sink, ts_source="recorded")
-    onset = sc.onset_s if spec.fault else None
+    run = ScenarioRun(sc)
+    onset = run.scenario.onset_s if spec.fault else None
     trackers = {"method": ScoreTracker(p.beta, onset)}
     baselines = make_baselines(cfg)
     for name in baselines:
@@ -148,7 +149,7 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
         bus_pair = (can.Bus(interface="virtual", channel=ch, preserve_timestamps=True),
                     can.Bus(interface="virtual", channel=ch, preserve_timestamps=True))
     try:
-        for kind, item in iter_scenario(sc):
+        for kind, item in run:
             if kind == "frame":
                 frames += 1
                 if bus_pair is not None:
@@ -157,13 +158,12 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
                 pipe.on_frame(item)
             elif kind == "truth":
                 truth.append(item)
-            elif kind == "labels":
-                labels = item
     finally:
         if bus_pair is not None:
             for b in bus_pair:
                 b.shutdown()
     pipe.finish()
+    labels = run.labels
     meas = sink.records.get("/apu/measurement", [])
     est = sink.records.get("/apu/estimate", [])
     table = rmse_table(meas, est, truth)

@@ -44,7 +44,7 @@ examples:
         parser.add_argument("-q", "--quiet", action="store_true", help="print only the summary")
 
     def run(self, args) -> int:
-        from sim.scenario import Scenario, iter_scenario
+        from sim.scenario import Scenario, ScenarioRun
 
         db, dbc_path, cfg = load_inputs(args)
         fault = None if args.fault in (None, "healthy", "none") else args.fault
@@ -74,7 +74,10 @@ examples:
         wall0 = time.perf_counter()
         t_first = None
         try:
-            for kind, item in iter_scenario(sc):
+            run = ScenarioRun(sc)
+            labels = run.labels
+            log.json("/sim/labels", labels.get("t", 0.0), labels)
+            for kind, item in run:
                 if kind == "truth":
                     truth.append(item)
                     log.json("/sim/truth", item["t"], item)
@@ -102,9 +105,7 @@ examples:
             gw.shutdown()
             log.close()
         wall = time.perf_counter() - wall0
-        if labels is None:
-            from sim.scenario import run_scenario  # labels only come with the full result
-            labels = run_scenario(sc).labels
+        labels = run.labels  # complete (start_complete_s) once the run has been iterated
         self._summary(args, pipeline, timeline, collect, truth, labels, sent, seen_by_ecu, wall, log_path, log)
         return 0 if not log.error else 1
 
