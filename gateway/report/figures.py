@@ -51,13 +51,15 @@ def _num(x) -> float:
 def series(records: Iterable[Mapping], *keys: str) -> tuple[np.ndarray, np.ndarray]:
     """(t, value) arrays of records[...][keys...], the records where the value is a finite number."""
     t, v = [], []
+    isfinite = math.isfinite
     for r in records:
         x = r
         for k in keys:
-            x = x.get(k) if isinstance(x, Mapping) else None
-        x = _num(x)
-        tt = _num(r.get("t"))
-        if math.isnan(x) or math.isnan(tt):
+            x = x.get(k) if type(x) is dict or isinstance(x, Mapping) else None
+        tt = r.get("t")
+        if type(x) is not float or type(tt) is not float:  # the slow path only for ints, None, strings
+            x, tt = _num(x), _num(tt)
+        if not (isfinite(x) and isfinite(tt)):
             continue
         t.append(tt)
         v.append(x)
