@@ -28,7 +28,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from gateway.contract import HYPOTHESES, MEASURED_NAMES
+from gateway.contract import MEASURED_NAMES
 from gateway.errors import UsageError
 from gateway.evaluation.rmse import rmse_table
 from gateway.recording.reader import FileProblem, iter_messages
