@@ -56,21 +56,26 @@ def draw_cycles(p: Protocol) -> list[CycleSpec]:
 class ScoreTracker:
     """Max score, first crossing of beta at/after onset (with the fault named then), alarm episodes."""
 
-    def __init__(self, beta: float, onset_s: float | None, clear: float = 0.5):
+    def __init__(self, beta: float | None, onset_s: float | None, clear: float = 0.5):
+        """beta None: detection is the method's own decision (baselines); else score >= beta."""
         self.beta, self.onset, self.clear = beta, onset_s, clear
         self.score = 0.0
         self.detected_t = None
         self.isolated = None
         self.first_cross_isolated = None
         self.alarms = 0
+        self.fired = False
         self._above = False
 
-    def update(self, t: float, score: float, named: str | None) -> None:
+    def update(self, t: float, score: float, named: str | None, fired: bool | None = None) -> None:
         if not math.isfinite(score):
             return
         if score > self.score:
             self.score = score
-        if score >= self.beta:
+        if fired is None:
+            fired = score >= self.beta
+        if fired:
+            self.fired = True
             if not self._above:
                 self.alarms += 1
                 self._above = True
@@ -79,13 +84,13 @@ class ScoreTracker:
             if self.detected_t is None and (self.onset is None or t >= self.onset):
                 self.detected_t = t
                 self.isolated = named
-        elif score < self.clear:
+        elif self.beta is None or score < self.clear:
             self._above = False
 
     def outcome(self, truth: str, hours: float) -> CycleOutcome:
         iso = self.isolated if self.isolated is not None else self.first_cross_isolated
         return CycleOutcome(truth=truth, score=self.score, detected_t=self.detected_t, isolated=iso,
-                            onset_s=self.onset, alarms=self.alarms, hours=hours)
+                            onset_s=self.onset, alarms=self.alarms, hours=hours, fired=self.fired)
 
 
 def _method_score(step) -> tuple[float, str]:
@@ -94,15 +99,11 @@ def _method_score(step) -> tuple[float, str]:
     return float(p[k]), HYPOTHESES[k]
 
 
-def _baseline_score(out) -> tuple[float, str | None]:
-    post = getattr(out, "posterior", None)
-    if post is not None and getattr(out, "score", None) is None:
-        k = max(FAULT_IDX, key=lambda i: post[i])
-        return float(post[k]), HYPOTHESES[k]
-    named = getattr(out, "isolated", None) or getattr(out, "decision", None)
-    if named in ("healthy", "none"):
-        named = None
-    return float(out.score), named
+def _baseline_score(out) -> tuple[float, str | None, bool]:
+    """(score for the ROC, fault named, whether the baseline's own decision fired)."""
+    named = getattr(out, "decision", None)
+    fired = named not in (None, "healthy", "none")
+    return float(out.score), (named if fired else None), fired
 
 
 def make_baselines(cfg) -> dict:
@@ -128,15 +129,14 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
     trackers = {"method": ScoreTracker(p.beta, onset)}
     baselines = make_baselines(cfg)
     for name in baselines:
-        trackers[name] = ScoreTracker(p.beta, onset)
+        trackers[name] = ScoreTracker(None, onset)
 
     def observe(m, step):
         s, named = _method_score(step)
         trackers["method"].update(m.t, s, named)
         for name, bl in baselines.items():
-            out = bl.step(m, step)
-            s, named = _baseline_score(out)
-            trackers[name].update(m.t, s, named)
+            s, named, fired = _baseline_score(bl.step(m))
+            trackers[name].update(m.t, s, named, fired)
 
     pipe.observers.append(observe)
     truth = []

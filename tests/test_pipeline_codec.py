@@ -136,3 +136,25 @@ def test_encoder_frames_decode_with_cantools_and_pass_e2e():
     # counters roll per message
     probs = [f for f in frames if f.arbitration_id == DB.get_message_by_name("GW_FaultProbabilities").frame_id]
     assert [f.data[1] & 0x0F for f in probs] == [0, 1, 2]
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_packer_equals_cantools_encode(data):
+    from gateway.codec.encode import _Packer
+    name = data.draw(st.sampled_from(["GW_HealthStatus", "GW_Heartbeat", "GW_FaultProbabilities", "GW_Estimates"]))
+    m = DB.get_message_by_name(name)
+    mux = {"GW_FaultProbabilities": ("ProbPage", 3), "GW_Estimates": ("EstPage", 2)}.get(name)
+    values = {}
+    page = data.draw(st.integers(0, mux[1] - 1)) if mux else None
+    for s in m.signals:
+        if mux and s.name == mux[0]:
+            values[s.name] = page
+            continue
+        if s.multiplexer_ids and page not in s.multiplexer_ids:
+            continue
+        raw = data.draw(st.integers(round((s.minimum - s.offset) / s.scale), round((s.maximum - s.offset) / s.scale)))
+        values[s.name] = raw * s.scale + s.offset
+    ours = bytes(_Packer(m).pack(values))
+    ref = m.encode(values, strict=False, padding=False)
+    assert ours == ref

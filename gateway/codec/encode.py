@@ -1,15 +1,15 @@
 """The gateway's own frames: GW_HealthStatus, GW_FaultProbabilities, GW_Estimates, GW_Heartbeat.
 
-Each frame is encoded by cantools on the DBC message (strict=False: values are
-clamped to the DBC range first, so a posterior of exactly 1.0 or an estimate
-past the range never raises), then E2E-protected: 4-bit rolling counter per
-message in byte 1, CRC-8H2F in byte 0 (profile 2). DM1 frames come from
-`gateway.faults.dm1`.
+Each frame is packed from a plan prepared once from the DBC message (the
+mirror of `gateway.codec.decode`): raw = round((value - offset) / factor),
+clamped to the signal's DBC [minimum, maximum] (so a posterior of exactly 1.0
+or an estimate past the range never raises or wraps), shifted into place, and
+then E2E-protected: 4-bit rolling counter per message in byte 1, CRC-8H2F in
+byte 0 (profile 2). Tests check the frames decode with cantools to the values.
+DM1 frames come from `gateway.faults.dm1`.
 """
 
 from __future__ import annotations
-
-import math
 
 import can
 
@@ -30,34 +30,49 @@ GATEWAY_STATES = ("STARTING", "RUNNING", "DEGRADED", "NO_ECU")
 LOG_STATES = ("OFF", "OK", "ERROR")
 
 
+class _Packer:
+    """Intel-order unsigned signals of one message: value -> raw -> bits (prepared once)."""
+
+    def __init__(self, message):
+        self.length = message.length
+        self.fields = {}
+        for s in message.signals:
+            if s.byte_order != "little_endian" or s.is_signed or s.is_float:
+                raise ValueError(f"{message.name}.{s.name}: the packer handles Intel unsigned signals only")
+            lo = 0 if s.minimum is None else round((s.minimum - s.offset) / s.scale)
+            hi = (1 << s.length) - 1 if s.maximum is None else round((s.maximum - s.offset) / s.scale)
+            self.fields[s.name] = (s.start, float(s.scale), float(s.offset), max(lo, 0), min(hi, (1 << s.length) - 1))
+
+    def pack(self, values: dict) -> bytearray:
+        word = 0
+        fields = self.fields
+        for name, v in values.items():
+            f = fields.get(name)
+            if f is None:
+                continue
+            start, scale, offset, lo, hi = f
+            if v is None or v != v:
+                raw = lo
+            else:
+                raw = int(round((v - offset) / scale))
+                raw = lo if raw < lo else (hi if raw > hi else raw)
+            word |= raw << start
+        return bytearray(word.to_bytes(self.length, "little"))
+
+
 class GatewayEncoder:
     def __init__(self, db):
         self.db = db
         self.messages = {n: db.get_message_by_name(n) for n in
                          ("GW_HealthStatus", "GW_FaultProbabilities", "GW_Estimates", "GW_Heartbeat")}
+        self.packers = {n: _Packer(m) for n, m in self.messages.items()}
         self.data_ids = {n: e2e_data_id(m) for n, m in self.messages.items()}
         self.counters = {n: 0 for n in self.messages}
         self.own_ids = {(m.frame_id, m.is_extended_frame) for m in db.messages if "APU_GW" in m.senders}
 
-    def _clamp(self, message, values: dict) -> dict:
-        out = {}
-        for s in message.signals:
-            if s.name not in values:
-                continue
-            v = values[s.name]
-            if v is None or (isinstance(v, float) and math.isnan(v)):
-                v = s.minimum or 0
-            if s.minimum is not None and v < s.minimum:
-                v = s.minimum
-            if s.maximum is not None and v > s.maximum:
-                v = s.maximum
-            out[s.name] = v
-        return out
-
     def _frame(self, name: str, values: dict, t: float) -> can.Message:
         m = self.messages[name]
-        values = dict(values, CRC=0, Counter=0)
-        payload = bytearray(m.encode(self._clamp(m, values), scaling=True, strict=False, padding=False))
+        payload = self.packers[name].pack(values)
         protect(payload, self.data_ids[name], self.counters[name])
         self.counters[name] = (self.counters[name] + 1) & 0x0F
         return can.Message(timestamp=t, arbitration_id=m.frame_id, is_extended_id=m.is_extended_frame,

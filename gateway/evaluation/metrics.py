@@ -31,17 +31,25 @@ class CycleOutcome:
     onset_s: float | None = None     # injected onset
     alarms: int = 0                  # separate alarm episodes at beta (false alarms on healthy cycles)
     hours: float = 0.0               # operating time covered by the cycle
+    fired: bool | None = None        # the method's own decision fired (None: use score >= beta)
 
 
 def _ratio(a: float, b: float) -> float:
     return float(a / b) if b else float("nan")
 
 
-def confusion(outcomes: list[CycleOutcome], beta: float) -> dict:
-    tp = sum(1 for o in outcomes if o.truth != "healthy" and o.score >= beta)
-    fn = sum(1 for o in outcomes if o.truth != "healthy" and o.score < beta)
-    fp = sum(1 for o in outcomes if o.truth == "healthy" and o.score >= beta)
-    tn = sum(1 for o in outcomes if o.truth == "healthy" and o.score < beta)
+def flagged(o: CycleOutcome, beta: float | None) -> bool:
+    """Whether the cycle counts as faulty: score >= beta, or (beta None) the method's own decision."""
+    if beta is None:
+        return bool(o.fired) if o.fired is not None else False
+    return o.score >= beta
+
+
+def confusion(outcomes: list[CycleOutcome], beta: float | None) -> dict:
+    tp = sum(1 for o in outcomes if o.truth != "healthy" and flagged(o, beta))
+    fn = sum(1 for o in outcomes if o.truth != "healthy" and not flagged(o, beta))
+    fp = sum(1 for o in outcomes if o.truth == "healthy" and flagged(o, beta))
+    tn = sum(1 for o in outcomes if o.truth == "healthy" and not flagged(o, beta))
     return {"tp": tp, "fp": fp, "fn": fn, "tn": tn}
 
 
@@ -78,7 +86,7 @@ def auc(fpr: list[float], tpr: list[float]) -> float:
     return float(np.sum(np.diff(x) * (y[1:] + y[:-1]) / 2.0))
 
 
-def isolation(outcomes: list[CycleOutcome], beta: float, labels: list[str]) -> tuple[float, dict]:
+def isolation(outcomes: list[CycleOutcome], beta: float | None, labels: list[str]) -> tuple[float, dict]:
     """Share of detected faulty cycles whose isolated fault is the injected one, and the per-type matrix.
 
     matrix[true][predicted], predicted in labels + "missed".
@@ -88,7 +96,7 @@ def isolation(outcomes: list[CycleOutcome], beta: float, labels: list[str]) -> t
     for o in outcomes:
         if o.truth == "healthy" or o.truth not in matrix:
             continue
-        if o.score >= beta:
+        if flagged(o, beta):
             detected += 1
             pred = o.isolated if o.isolated in matrix[o.truth] else "unknown"
             if pred not in matrix[o.truth]:
@@ -115,9 +123,13 @@ def false_alarms_per_hour(outcomes: list[CycleOutcome]) -> float:
     return _ratio(sum(o.alarms for o in healthy), hours)
 
 
-def summarise(outcomes: list[CycleOutcome], beta: float, labels: list[str],
+def summarise(outcomes: list[CycleOutcome], beta: float | None, labels: list[str],
               paper_betas=(0.90, 0.91, 0.92, 0.93, 0.94, 0.95, 0.96, 0.97, 0.98, 0.99)) -> dict:
-    """Every metric of the report for one method."""
+    """Every metric of the report for one method.
+
+    beta: the operating point on the score (a posterior threshold); None uses each cycle's own
+    decision (`fired`), for baselines whose score is not a probability.
+    """
     c = confusion(outcomes, beta)
     fpr, tpr, th = roc(outcomes)
     iso, matrix = isolation(outcomes, beta, labels)
@@ -126,7 +138,7 @@ def summarise(outcomes: list[CycleOutcome], beta: float, labels: list[str],
     out["auc"] = auc(fpr, tpr)
     out["roc"] = {"fpr": fpr, "tpr": tpr, "thresholds": [None if math.isinf(x) else x for x in th]}
     paper = []
-    for b in paper_betas:
+    for b in (paper_betas if beta is not None else ()):
         cb = confusion(outcomes, b)
         r = rates(cb)
         paper.append({"beta": b, "tpr": r["sensitivity"], "fpr": 1.0 - r["specificity"]

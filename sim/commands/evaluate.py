@@ -152,7 +152,7 @@ def aggregate(results: list[dict], proto, cfg, wall: float) -> dict:
     per = {}
     for m in methods:
         outcomes = [CycleOutcome(**r["outcomes"][m]) for r in results]
-        per[m] = summarise(outcomes, proto.beta, labels)
+        per[m] = summarise(outcomes, proto.beta if m == "method" else None, labels)
     rmse = {}
     for n in ("rotor_speed", "egt", "oil_pressure"):
         sse = sum(r["rmse"][n]["sse"] for r in results)
