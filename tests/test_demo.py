@@ -78,3 +78,13 @@ def test_replay_makes_the_decisions_the_live_run_made(demo_log, tmp_path, capsys
     raised = [r for r in iter_json(demo_log, "/apu/health") if r["event"] and r["event"]["kind"] == "raised"]
     for r in raised:
         assert r["event"]["fault"] in printed and str(r["event"]["spn"]) in printed
+
+
+def test_every_json_channel_validates_against_its_schema(demo_log):
+    from gateway.recording.reader import schema_violations
+    s = summary(demo_log)
+    topics = {c["topic"] if isinstance(c, dict) else c for c in s["channels"]}
+    for t in ("/can/frames", "/apu/measurement", "/apu/estimate", "/apu/innovation", "/apu/posterior",
+              "/apu/health", "/gateway/stats", "/gateway/events", "/sim/truth", "/sim/labels"):
+        assert t in str(topics), t
+    assert schema_violations(demo_log) == {}
