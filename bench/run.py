@@ -39,6 +39,7 @@ def _modules(only: list[str] | None):
             continue
         spec = importlib.util.spec_from_file_location(f.stem, f)
         mod = importlib.util.module_from_spec(spec)
+        sys.modules[f.stem] = mod  # dataclasses in the module look themselves up there
         spec.loader.exec_module(mod)
         yield short, mod
 
