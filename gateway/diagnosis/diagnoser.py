@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gateway.contract import HYPOTHESES
+from gateway.contract import FAULTS, HYPOTHESES
 from gateway.diagnosis.alarms import AlarmLatch, FaultEvent
 from gateway.diagnosis.classifier import GaussianMixtureLikelihood, RecursiveClassifier, transition_matrix
-from gateway.diagnosis.signature import SIGNATURE_NAMES, START_MODES, SignatureTracker
+from gateway.diagnosis.signature import SIGNATURE_NAMES, START_MODES, STEADY_MODES, SignatureTracker
 from gateway.estimation.ekf import Ekf
 from gateway.estimation.model import IA, N_STATE, STATE_NAMES, ApuModel, ModelParams
 from gateway.faults.catalogue import FaultCatalogue
@@ -53,7 +53,8 @@ def build_likelihood(cc: dict, d: int = len(SIGNATURE_NAMES)) -> GaussianMixture
     """The mixture components of every hypothesis from [classifier] (see classifier.py)."""
     sig0 = np.asarray(cc["healthy_sigma"], float)
     S0 = np.diag(sig0 ** 2)
-    m, s = float(cc["fault_magnitude"]), float(cc["fault_spread"])
+    mags = dict(zip(FAULTS, np.asarray(cc["fault_magnitude"], float)))
+    spreads = dict(zip(FAULTS, np.asarray(cc["fault_spread"], float)))
     means, covs, weights, owner = [], [], [], []
 
     def unit(**kw):
@@ -63,6 +64,7 @@ def build_likelihood(cc: dict, d: int = len(SIGNATURE_NAMES)) -> GaussianMixture
         return v / np.linalg.norm(v)
 
     def add(hyp, directions):
+        m, s = mags[hyp], spreads[hyp]
         for dvec in directions:
             means.append(m * dvec)
             covs.append(S0 + s * s * np.outer(dvec, dvec))
@@ -131,8 +133,8 @@ class Diagnoser:
         self.model = ApuModel(ModelParams.from_config(config["model"]))
         self.ekf = build_ekf(config, self.model)
         self.q_run = self.ekf.q_density.copy()
-        self.q_start = self.q_run.copy()
-        self.q_start[IA] = float(ec["q_accel_deficit_start"]) ** 2
+        self.q_run[IA] = 0.0                               # the start's deficit is held while running
+        self.q_start = np.concatenate([ec["q_physical_transient"], ec["q_health_transient"]]).astype(float) ** 2
         self.classifier = build_classifier(config)
         self.signature = SignatureTracker(
             np.asarray(sc["scale"], float), float(sc["tau_ref_s"]), float(sc["tau_ref_transient_s"]),
@@ -149,7 +151,10 @@ class Diagnoser:
         self.stuck_samples = int(sc["stuck_samples"])
         self.invalid_timeout_s = float(sc["invalid_timeout_s"])
         self.stuck_log_lr = float(cc["stuck_log_lr"])
-        self.u = np.asarray(ec["u_default"], float).copy()
+        self.u = np.zeros(9)                               # INPUTS + time since the start began
+        self.u[:8] = np.asarray(ec["u_default"], float)
+        self.u[8] = -1.0
+        self._start_t: float | None = None
         self._initialised = np.zeros(5, bool)
         self._last_y: list = [None] * 5
         self._repeat = [0] * 5
@@ -175,8 +180,15 @@ class Diagnoser:
         y = np.asarray(m.y, float)
         valid = np.asarray(m.valid, bool) & np.isfinite(y)
         uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
-        self.u[uv] = np.asarray(m.u, float)[uv]          # hold the last valid input
+        self.u[:8][uv] = np.asarray(m.u, float)[uv]      # hold the last valid input
         u = self.u
+        if u[0] in START_MODES:                         # time since the start began (start curve)
+            if self._start_t is None:
+                self._start_t = t
+            u[8] = t - self._start_t
+        else:
+            self._start_t = None
+            u[8] = -1.0
         # data quality: exact repeats (stuck sensor) and long invalidity (5 channels: plain Python)
         yl, vl = y.tolist(), valid.tolist()
         last, rep, lvt = self._last_y, self._repeat, self._last_valid_t
@@ -199,7 +211,7 @@ class Diagnoser:
             self._initialise_channels(y, use)
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         self._t_prev = t
-        q = self.q_start if u[0] in START_MODES else self.q_run
+        q = self.q_run if u[0] in STEADY_MODES else self.q_start
         self.ekf.step(t, y, use, u, q)
         x = self.ekf.x
         post_prev_healthy = float(self.classifier.posterior[0])

@@ -20,8 +20,8 @@ What is done instead:
        s_k = (theta_k - theta_ref_k) / scale
        theta_ref_k = theta_ref_{k-1} + (theta_k - theta_ref_{k-1}) (1 - exp(-dt / tau))
 
-   with tau = tau_ref_transient_s during start, mode changes and set-point/load/bleed
-   steps (the mismatch moves there, and the reference follows it quickly) and
+   outside the steady modes (start, shutdown) theta_ref = theta; tau = tau_ref_transient_s for
+   transient_hold_s after mode changes and set-point/load/bleed steps (the mismatch moves there, and the reference follows it quickly) and
    tau = tau_ref_s (tens of seconds) in steady operation; the reference is frozen while
    the healthy posterior is below freeze_below_healthy (a fault being detected is never
    learned as normal). A fault that starts mid-run is a change over a ramp of seconds:
@@ -46,7 +46,7 @@ from gateway.estimation.model import HEALTH, HEALTH_NAMES, U_BLEED, U_LOAD, U_MO
 SIGNATURE_NAMES: tuple[str, ...] = HEALTH_NAMES
 I_ACCEL = SIGNATURE_NAMES.index("accel_deficit")
 START_MODES = (1.0, 2.0)           # START, ACCEL (gateway.contract.MODES)
-STEADY_MODES = (3.0, 4.0)          # RUN, LOAD
+STEADY_MODES = (3.0, 4.0, 5.0)     # RUN, LOAD, COOLDOWN (at speed, unloaded)
 
 
 class SignatureTracker:
@@ -80,15 +80,21 @@ class SignatureTracker:
         if self._u_last is None:
             self._u_last = uop
         self._mode_last = mode
-        self.transient = t < self._transient_until or mode not in STEADY_MODES
+        steady = mode in STEADY_MODES
+        self.transient = t < self._transient_until or not steady
         if self.reference is None:
             self.reference = theta.copy()
             self._t0 = t
-        if t - self._t0 < self.warmup_s:
-            self.reference[:] = theta          # the filter is still converging from its first sample
+        if t - self._t0 < self.warmup_s or not steady:
+            # converging from the first sample, or starting / shutting down: the schedules are
+            # least exact there and the catalogued faults (but hung_start) are steady-state
+            # ones, so the reference follows the health estimates at once
+            self.reference[:] = theta
         elif p_healthy >= self.freeze_below_healthy:
             tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
             self.reference += (theta - self.reference) * (1.0 - math.exp(-dt / tau))
         self.reference[I_ACCEL] = 0.0
         self.signature = (theta - self.reference) / self.scale
+        if self.signature[I_ACCEL] < 0.0:
+            self.signature[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
         return self.signature

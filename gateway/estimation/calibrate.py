@@ -1,20 +1,23 @@
 """Identify the model's coefficients from HEALTHY measurement vectors by least squares.
 
-The schedules of model.py are linear in their coefficients, so each is an ordinary
-least-squares fit on steady operating points (the mean of each channel over a segment
-where the speed set point, load and bleed have been constant for a while, after the
-lags have settled)::
+Each schedule of model.py is linear in its coefficients c, and each physical state is a
+first-order lag of its schedule: x' = s + (x - s) exp(-dt / tau). For every tau of a grid
+the lag is undone on the smoothed measurement (z = x_s + tau dx_s/dt estimates s), c is
+the ordinary least-squares solution of A c = z over all healthy samples (start, steps,
+load and bleed changes included), and the tau kept is the one whose lag, driven by
+A c, reproduces the raw measurement best::
 
-    W            = w0 + w1 FuelCommand                    -> [1, cmd] [w0, w1]^T
-    T - T_in     = e0 + e1 W / (Nr pr)                    -> [1, q]   [e0, e1]^T
-    P            = p0 + p1 Nr + p2 Nr^2                   -> [1, Nr, Nr^2]
-    V            = v0 + v2 Nr^2                           -> [1, Nr^2]
+    W            = w0 + w1 FuelCommand                          A = [1, cmd]
+    T            = e0 + et T_in + e1 q + eb B + el L            A = [1, T_in, q, B, L], q = W theta_in/(Nr pr)
+    P            = p0 + p1 Nr + p2 Nr^2                         A = [1, Nr, Nr^2]
+    V            = v0 + v2 Nr^2                                 A = [1, Nr^2]
 
-The time constants are then found one channel at a time by a grid search that minimises
-the squared error between the measurement and the lag x' = s + (x - s) exp(-dt / tau)
-driven by the schedule of the measured (or commanded) inputs over whole runs, start and
-steps included. Only measurement vectors go in: no simulator internals (in the field,
-recorded healthy cycles of the unit or the fleet do the same job).
+(Nr, q from the smoothed speed and fuel flow; W and T on the steady modes only, where the
+faults are looked for; P and V over the whole speed range.) The healthy start curve is the median over
+runs of the smoothed speed at 1 s steps of the time since the start began; tau_n is then
+grid-searched on the speed's lag behind that curve and behind the set point. Only
+measurement vectors go in: no simulator internals (in the field, recorded healthy cycles
+of the unit or the fleet do the same job).
 """
 
 from __future__ import annotations
@@ -24,10 +27,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from gateway.estimation.model import P_STD, U_CMD, U_LOAD, U_MODE, U_PAMB, U_SP, U_TIN, U_BLEED, ModelParams
+from gateway.estimation.model import P_STD, U_BLEED, U_CMD, U_LOAD, U_MODE, U_PAMB, U_TIN, ModelParams
 from gateway.records import MeasurementVector
 
-STEADY_MODES = (3.0, 4.0)
+STEADY_MODES = (3.0, 4.0, 5.0)   # RUN, LOAD, COOLDOWN
 
 
 def _arrays(run: list[MeasurementVector]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -54,87 +57,8 @@ def _hold(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def steady_points(run: list[MeasurementVector], settle_s: float = 4.0, min_s: float = 3.0) -> np.ndarray:
-    """Rows [N, T, P, W, V, cmd, T_in, p_amb] averaged over each steady segment of one run."""
-    t, y, u, _ = _arrays(run)
-    key = np.column_stack([u[:, U_MODE], np.round(u[:, U_SP]), np.round(u[:, U_LOAD]), np.round(u[:, U_BLEED])])
-    change = np.any(np.diff(key, axis=0) != 0, axis=1)
-    bounds = np.concatenate([[0], np.flatnonzero(change) + 1, [len(t)]])
-    rows = []
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        if u[a, U_MODE] not in STEADY_MODES:
-            continue
-        sel = (t[a:b] >= t[a] + settle_s)
-        if sel.sum() < 2 or t[b - 1] - (t[a] + settle_s) < min_s:
-            continue
-        seg_y = y[a:b][sel]
-        seg_u = u[a:b][sel]
-        rows.append(np.concatenate([np.nanmedian(seg_y, axis=0),
-                                    [np.mean(seg_u[:, U_CMD]), np.mean(seg_u[:, U_TIN]), np.mean(seg_u[:, U_PAMB])]]))
-    return np.array(rows).reshape(-1, 8)
-
-
-def fit_schedules(points: np.ndarray, n_ref: float = 50500.0, nr_min: float = 0.05) -> dict[str, float]:
-    """Least-squares coefficients of the four schedules from steady points (see steady_points)."""
-    if len(points) < 3:
-        raise ValueError(f"need at least 3 steady operating points, got {len(points)}")
-    N, T, P, W, V, cmd, tin, pamb = points.T
-    nr = np.maximum(N / n_ref, nr_min)
-    pr = pamb / P_STD
-
-    def ls(A, b):
-        ok = np.all(np.isfinite(A), axis=1) & np.isfinite(b)
-        return np.linalg.lstsq(A[ok], b[ok], rcond=None)[0]
-
-    one = np.ones_like(N)
-    w0, w1 = ls(np.column_stack([one, cmd]), W)
-    e0, e1 = ls(np.column_stack([one, W / (nr * pr)]), T - tin)
-    p0, p1, p2 = ls(np.column_stack([one, nr, nr * nr]), P)
-    v0, v2 = ls(np.column_stack([one, nr * nr]), V)
-    return {k: float(v) for k, v in dict(w0=w0, w1=w1, e0=e0, e1=e1, p0=p0, p1=p1, p2=p2, v0=v0, v2=v2).items()}
-
-
-def _lag_error(t, target, meas, tau) -> float:
-    x = meas[np.flatnonzero(np.isfinite(meas))[0]] if np.isfinite(meas).any() else 0.0
-    err, n = 0.0, 0
-    for k in range(1, len(t)):
-        e = math.exp(-(t[k] - t[k - 1]) / tau)
-        s = target[k - 1]
-        x = s + (x - s) * e
-        if math.isfinite(meas[k]):
-            err += (meas[k] - x) ** 2
-            n += 1
-    return err / max(n, 1)
-
-
-def fit_time_constants(runs: list[list[MeasurementVector]], params: ModelParams,
-                       grid: np.ndarray | None = None) -> dict[str, float]:
-    """Grid search of tau_n, tau_w, tau_t, tau_p, tau_v on whole healthy runs."""
-    grid = np.geomspace(0.05, 10.0, 25) if grid is None else grid
-    p = params
-    cost = {k: np.zeros(len(grid)) for k in ("tau_n", "tau_w", "tau_t", "tau_p", "tau_v")}
-    for run in runs:
-        t, y, u, _ = _arrays(run)
-        N, T, P, W, V = y.T
-        Ns = _smooth(N, 25)
-        Ws = _smooth(W, 5)
-        nr = np.maximum(Ns / p.n_ref, p.nr_min)
-        pr = u[:, U_PAMB] / P_STD
-        targets = {
-            "tau_n": (u[:, U_SP], N),
-            "tau_w": (p.w0 + p.w1 * u[:, U_CMD], W),
-            "tau_t": (u[:, U_TIN] + p.e0 + p.e1 * Ws / (nr * pr), T),
-            "tau_p": (p.p0 + p.p1 * nr + p.p2 * nr * nr, P),
-            "tau_v": (p.v0 + p.v2 * nr * nr, V),
-        }
-        for k, (target, meas) in targets.items():
-            target = np.nan_to_num(target, nan=float(np.nanmean(target)))
-            cost[k] += [_lag_error(t, target, meas, g) for g in grid]
-    return {k: float(grid[int(np.argmin(c))]) for k, c in cost.items()}
-
-
 def _smooth(a: np.ndarray, n: int) -> np.ndarray:
-    """Centred moving average ignoring NaN."""
+    """Centred moving average over n samples, ignoring NaN."""
     ok = np.isfinite(a)
     v = np.where(ok, a, 0.0)
     k = np.ones(n)
@@ -144,12 +68,136 @@ def _smooth(a: np.ndarray, n: int) -> np.ndarray:
         return np.where(den > 0, num / den, np.nan)
 
 
-def calibrate(runs: list[list[MeasurementVector]], base: ModelParams | None = None) -> ModelParams:
-    """Schedules by least squares on the steady points of all runs, then the time constants."""
+def _lag_sim(t: np.ndarray, target: np.ndarray, x0: float, tau: float) -> np.ndarray:
+    out = np.empty_like(target)
+    x = x0
+    out[0] = x
+    e = np.exp(-np.diff(t, prepend=t[0]) / tau)
+    for k in range(1, len(t)):
+        s = target[k - 1]
+        x = s + (x - s) * e[k]
+        out[k] = x
+    return out
+
+
+class _Run:
+    """One healthy run as arrays: t, y (NaN = invalid), u (held), smoothed channels."""
+
+    def __init__(self, run: list[MeasurementVector], n_ref: float, nr_min: float, smooth_n: int = 15):
+        self.t, self.y, self.u, _ = _arrays(run)
+        self.ys = np.column_stack([_smooth(self.y[:, j], smooth_n) for j in range(5)])
+        self.nr = np.maximum(self.ys[:, 0] / n_ref, nr_min)
+        self.pr = self.u[:, U_PAMB] / P_STD * 288.15 / self.u[:, U_TIN]   # q = W theta_in / (Nr pr)
+        mode = self.u[:, U_MODE]
+        starting = np.isin(mode, (1.0, 2.0))
+        self.tau_start = np.full(len(self.t), -1.0)
+        t_start = None
+        for k in range(len(self.t)):
+            if starting[k]:
+                t_start = self.t[k] if t_start is None else t_start
+                self.tau_start[k] = self.t[k] - t_start
+            else:
+                t_start = None
+        self.running = mode > 0
+        self.steady = np.isin(mode, STEADY_MODES)
+
+
+def _features(r: _Run, channel: int) -> np.ndarray:
+    one = np.ones(len(r.t))
+    if channel == 3:
+        return np.column_stack([one, r.u[:, U_CMD]])
+    if channel == 1:
+        q = r.ys[:, 3] / (r.nr * r.pr)
+        return np.column_stack([one, r.u[:, U_TIN], q, r.u[:, U_BLEED], r.u[:, U_LOAD]])
+    if channel == 2:
+        return np.column_stack([one, r.nr, r.nr ** 2])
+    return np.column_stack([one, r.nr ** 2])
+
+
+def fit_lagged(runs: list[_Run], channel: int, grid: np.ndarray, steady_only: bool = False) -> tuple[np.ndarray, float]:
+    """(coefficients, tau) of one channel: least squares on the de-lagged measurement per tau,
+    tau chosen by the error of the lag it implies against the raw measurement."""
+    best = (np.inf, None, None)
+    for tau in grid:
+        A_all, z_all = [], []
+        for r in runs:
+            xs = r.ys[:, channel]
+            z = xs + tau * np.gradient(xs, r.t)
+            A = _features(r, channel)
+            ok = np.all(np.isfinite(A), axis=1) & np.isfinite(z) & (r.steady if steady_only else r.running)
+            A_all.append(A[ok])
+            z_all.append(z[ok])
+        A, z = np.vstack(A_all), np.concatenate(z_all)
+        c = np.linalg.lstsq(A, z, rcond=None)[0]
+        err, n = 0.0, 0
+        for r in runs:
+            target = np.nan_to_num(_features(r, channel) @ c, nan=0.0)
+            meas = r.y[:, channel]
+            x0 = meas[np.flatnonzero(np.isfinite(meas))[0]]
+            sim = _lag_sim(r.t, target, x0, tau)
+            ok = np.isfinite(meas) & (r.steady if steady_only else r.running)
+            err += float(np.sum((meas[ok] - sim[ok]) ** 2))
+            n += int(ok.sum())
+        if err / n < best[0]:
+            best = (err / n, c, tau)
+    return best[1], float(best[2])
+
+
+def start_curve(runs: list[_Run], step_s: float = 1.0) -> np.ndarray:
+    """Median over runs of the smoothed speed at tau = 0, 1, 2, ... s after the start began,
+    as long as at least half the runs are still starting."""
+    curve = []
+    k = 0
+    while True:
+        vals = []
+        for r in runs:
+            i = np.flatnonzero((r.tau_start >= k * step_s) & (r.tau_start < (k + 1) * step_s))
+            if i.size:
+                vals.append(np.nanmedian(r.ys[i[:3], 0]))
+        if len(vals) < max(1, len(runs) // 2):
+            break
+        curve.append(float(np.median(vals)))
+        k += 1
+    return np.array(curve)
+
+
+def fit_tau_n(runs: list[_Run], curve: np.ndarray, n_grid: np.ndarray) -> float:
+    params = ModelParams(start_curve=tuple(curve))
+    from gateway.estimation.model import ApuModel
+    model = ApuModel(params)
+    best = (np.inf, None)
+    for tau in n_grid:
+        err = 0.0
+        for r in runs:
+            u9 = np.column_stack([r.u, r.tau_start])
+            target = np.array([model.speed_target(u)[0] for u in u9])
+            meas = r.y[:, 0]
+            sim = _lag_sim(r.t, target, float(np.nan_to_num(meas[0])), tau)
+            ok = np.isfinite(meas) & r.running
+            err += float(np.sum((meas[ok] - sim[ok]) ** 2))
+        if err < best[0]:
+            best = (err, tau)
+    return float(best[1])
+
+
+def calibrate(runs: list[list[MeasurementVector]], base: ModelParams | None = None,
+              grid: np.ndarray | None = None) -> ModelParams:
+    """All coefficients of the model from healthy runs (see the module docstring)."""
     base = base or ModelParams()
-    points = np.vstack([steady_points(r) for r in runs])
-    params = replace(base, **fit_schedules(points, base.n_ref, base.nr_min))
-    return replace(params, **fit_time_constants(runs, params))
+    grid = np.geomspace(0.05, 8.0, 20) if grid is None else grid
+    rs = [_Run(r, base.n_ref, base.nr_min) for r in runs]
+    # fuel and EGT: fitted where the faults are looked for (steady modes); the pump and the
+    # vibration need the whole speed range, so the start is in their fit
+    (w0, w1), tau_w = fit_lagged(rs, 3, grid, steady_only=True)
+    (e0, et, e1, eb, el), tau_t = fit_lagged(rs, 1, grid, steady_only=True)
+    (p0, p1, p2), tau_p = fit_lagged(rs, 2, grid)
+    (v0, v2), tau_v = fit_lagged(rs, 4, grid)
+    curve = start_curve(rs)
+    tau_n = fit_tau_n(rs, curve, grid)
+    kw = dict(w0=w0, w1=w1, e0=e0, et=et, e1=e1, eb=eb, el=el, p0=p0, p1=p1, p2=p2, v0=v0, v2=v2,
+              tau_w=tau_w, tau_t=tau_t, tau_p=tau_p, tau_v=tau_v, tau_n=tau_n)
+    return replace(base, start_curve=tuple(round(float(c), 1) for c in curve),
+                   **{k: float(v) for k, v in kw.items()})
 
 
 def noise_sigmas(runs: list[list[MeasurementVector]]) -> np.ndarray:
@@ -158,8 +206,7 @@ def noise_sigmas(runs: list[list[MeasurementVector]]) -> np.ndarray:
     for run in runs:
         t, y, u, _ = _arrays(run)
         steady = np.isin(u[:, U_MODE], STEADY_MODES)
-        dy = np.diff(y, axis=0)[steady[1:] & steady[:-1]]
-        d.append(dy)
+        d.append(np.diff(y, axis=0)[steady[1:] & steady[:-1]])
     dy = np.vstack(d)
     med = np.nanmedian(dy, axis=0)
     return 1.4826 * np.nanmedian(np.abs(dy - med), axis=0) / math.sqrt(2.0)

@@ -20,7 +20,9 @@ State x (STATE_NAMES order)::
    10 speed_offset     bN   rpm    speed sensor reading minus true speed  (health, random walk)
 
 Inputs u (gateway.contract.INPUT_NAMES order): mode, speed_setpoint (rpm), fuel_command (%),
-generator_load (kW), bleed_demand (%), starter_on, inlet_temp (K), ambient_pressure (kPa).
+generator_load (kW), bleed_demand (%), starter_on, inlet_temp (K), ambient_pressure (kPa);
+optionally a 9th entry, the time since the start began (s, the Diagnoser supplies it; < 0 or
+absent = not starting).
 
 Each physical state is a first-order lag towards a steady-state schedule, discretised
 exactly for any dt (so a long gap between frames cannot make it unstable)::
@@ -32,9 +34,14 @@ exactly for any dt (so a long gap between frames cannot make it unstable)::
 with the schedules (Nr = max(N / n_ref, nr_min), pr = ambient_pressure / 101.325,
 L = generator_load / load_ref, B = bleed_demand / 100)::
 
-    s_N = N_sp (1 - a)                                        speed governor holds the set point
+    s_N = N_start(tau) (1 - a)   while starting (mode START/ACCEL, tau = time since start within
+                                 the healthy start curve N_start, a table at 1 s steps; before
+                                 deficit_from_s, i.e. before light-off, without the (1 - a))
+    s_N = N_sp                   otherwise: the speed governor holds the set point; a is held
     s_W = (1 + eta) (w0 + w1 FuelCommand)                     fuel metering
-    s_T = T_in + e0 + e1 q + dT,  q = W / (Nr pr)             EGT rises with fuel-air ratio
+    s_T = e0 + et T_in + e1 q + eb B + el L + dT,  q = W theta_in / (Nr pr), theta_in = T_in / 288.15
+                                 EGT rises with inlet temperature and fuel-air ratio (bleed and
+                                 generator load add work the turbine must extract)
     s_P = p0 + p1 Nr + p2 Nr^2 + dP                           oil pump on spool speed
     s_V = v0 + v2 Nr^2 + dV                                   imbalance force ~ speed^2
 
@@ -66,8 +73,10 @@ HEALTH_NAMES: tuple[str, ...] = STATE_NAMES[5:]
 # indices into x
 IN, IT, IP, IW, IV, IDT, IDP, IETA, IDV, IA, IBN = range(N_STATE)
 # indices into u
-U_MODE, U_SP, U_CMD, U_LOAD, U_BLEED, U_STARTER, U_TIN, U_PAMB = range(8)
+U_MODE, U_SP, U_CMD, U_LOAD, U_BLEED, U_STARTER, U_TIN, U_PAMB, U_TSTART = range(9)
+START_MODES = (1.0, 2.0)         # START, ACCEL (gateway.contract.MODES)
 P_STD = 101.325  # kPa, ISA sea level
+T_STD = 288.15   # K, ISA sea level
 
 
 @dataclass
@@ -84,17 +93,26 @@ class ModelParams:
     w0: float = 0.0
     w1: float = 1.6
     e0: float = 20.0
+    et: float = 1.0
     e1: float = 3.5
+    eb: float = 0.0
+    el: float = 0.0
     p0: float = 5.0
     p1: float = 20.0
     p2: float = 330.0
     v0: float = 0.3
     v2: float = 3.0
+    start_curve: tuple = ()      # healthy N during the start at tau = 0, 1, 2, ... s [rpm]
+    deficit_from_s: float = 8.0  # the acceleration deficit acts from this tau on (after light-off) [s]
 
     @classmethod
     def from_config(cls, table: dict) -> "ModelParams":
         names = {f.name for f in fields(cls)}
-        return cls(**{k: float(v) for k, v in table.items() if k in names})
+        kw = {}
+        for k, v in table.items():
+            if k in names:
+                kw[k] = tuple(float(a) for a in v) if isinstance(v, list) else float(v)
+        return cls(**kw)
 
     def as_dict(self) -> dict[str, float]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -112,6 +130,17 @@ class ApuModel:
         self.H[2, IP] = 1.0
         self.H[3, IW] = 1.0
         self.H[4, IV] = 1.0
+        self._curve = np.asarray(self.p.start_curve, float)
+
+    def speed_target(self, u: np.ndarray) -> tuple[float, bool]:
+        """(N target, whether the start curve applies): the start curve while starting, else N_sp."""
+        curve = self._curve
+        if len(u) > U_TSTART and u[U_MODE] in START_MODES and curve.size:
+            tau = u[U_TSTART]
+            if 0.0 <= tau < curve.size - 1:
+                i = int(tau)
+                return curve[i] + (curve[i + 1] - curve[i]) * (tau - i), tau >= self.p.deficit_from_s
+        return u[U_SP], False
 
     # -- pieces shared by f and F -------------------------------------------------------------
     def _nr(self, n: float) -> tuple[float, float]:
@@ -127,10 +156,11 @@ class ApuModel:
         p = self.p
         nr, _ = self._nr(x[IN])
         pr = u[U_PAMB] / P_STD
-        q = x[IW] / (nr * pr)
+        q = x[IW] * u[U_TIN] / (T_STD * nr * pr)
+        target, starting = self.speed_target(u)
         return np.array([
-            u[U_SP] * (1.0 - x[IA]),
-            u[U_TIN] + p.e0 + p.e1 * q + x[IDT],
+            target * (1.0 - x[IA]) if starting else target,
+            p.e0 + p.et * u[U_TIN] + p.e1 * q + p.eb * u[U_BLEED] + p.el * u[U_LOAD] + x[IDT],
             p.p0 + p.p1 * nr + p.p2 * nr * nr + x[IDP],
             (1.0 + x[IETA]) * (p.w0 + p.w1 * u[U_CMD]),
             p.v0 + p.v2 * nr * nr + x[IDV],
@@ -163,17 +193,18 @@ class ApuModel:
         whose other entries are only the ones written here (see ekf.py)."""
         p = self.p
         nr, dnr = self._nr(x[IN])
-        pr = u[U_PAMB] / P_STD
+        pr = u[U_PAMB] / P_STD * T_STD / u[U_TIN]     # corrected: q = W / (Nr pr) with this pr
         en = math.exp(-dt / p.tau_n)
         et = math.exp(-dt / p.tau_t)
         ep = math.exp(-dt / p.tau_p)
         ew = math.exp(-dt / p.tau_w)
         ev = math.exp(-dt / p.tau_v)
         gn, gt, gp, gw, gv = 1.0 - en, 1.0 - et, 1.0 - ep, 1.0 - ew, 1.0 - ev
-        # N row: s_N = N_sp (1 - a)
+        # N row: s_N = N_start(tau) (1 - a) while starting, N_sp otherwise
+        target, starting = self.speed_target(u)
         F[IN, IN] = en
-        F[IN, IA] = -gn * u[U_SP]
-        # T row: s_T = T_in + e0 + e1 W / (Nr pr) + dT
+        F[IN, IA] = -gn * target if starting else 0.0
+        # T row: s_T = e0 + et T_in + e1 W theta_in / (Nr pr) + eb B + el L + dT
         F[IT, IT] = et
         F[IT, IW] = gt * p.e1 / (nr * pr)
         F[IT, IN] = -gt * p.e1 * x[IW] * dnr / (nr * nr * pr)
@@ -200,11 +231,12 @@ class ApuModel:
         nr = n / p.n_ref
         if nr < p.nr_min:
             nr = p.nr_min
-        pr = u[U_PAMB] / P_STD
+        pr = u[U_PAMB] / P_STD * T_STD / u[U_TIN]
         out = x.copy()
         # F's diagonal of the physical block holds e_j; s_j + (x_j - s_j) e_j
-        sn = u[U_SP] * (1.0 - x[IA])
-        st = u[U_TIN] + p.e0 + p.e1 * w / (nr * pr) + x[IDT]
+        target, starting = self.speed_target(u)
+        sn = target * (1.0 - x[IA]) if starting else target
+        st = p.e0 + p.et * u[U_TIN] + p.e1 * w / (nr * pr) + p.eb * u[U_BLEED] + p.el * u[U_LOAD] + x[IDT]
         sp = p.p0 + p.p1 * nr + p.p2 * nr * nr + x[IDP]
         sw = (1.0 + x[IETA]) * (p.w0 + p.w1 * u[U_CMD])
         sv = p.v0 + p.v2 * nr * nr + x[IDV]
