@@ -66,11 +66,15 @@ def test_ekf_equals_filterpy_over_1000_steps_with_missing_measurements():
     assert n_partial > 500
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_jacobian_f_equals_finite_differences(seed):
+@pytest.mark.parametrize("seed,mode,tau", [(0, None, None), (1, None, None), (2, 1.0, 20.0), (3, 6.0, None)])
+def test_jacobian_f_equals_finite_differences(seed, mode, tau):
     model = ApuModel(ModelParams.from_config(load_config()["model"]))
     rng = np.random.default_rng(seed)
     u = _profile(rng.uniform(0, 20))
+    if mode is not None:
+        u[0] = mode                                   # start (with the start curve) / shutdown (spool-down)
+    if tau is not None:
+        u = np.append(u, tau)
     x = model.steady_state(u) * (1 + 0.05 * rng.standard_normal(N_STATE))
     x[5:] = [5.0, -3.0, 0.01, 0.1, 0.02, 100.0]
     dt = 0.02
@@ -147,8 +151,12 @@ def test_nis_and_dof_reported():
 def test_fast_path_f_and_jacobian_equal_the_readable_ones():
     model = ApuModel(ModelParams.from_config(load_config()["model"]))
     rng = np.random.default_rng(11)
-    for _ in range(20):
+    for k in range(30):
         u = _profile(rng.uniform(0, 20))
+        if k % 3 == 1:
+            u = np.append(u, rng.uniform(0, 30))       # starting: start curve and deficit
+        elif k % 3 == 2:
+            u[0] = 6.0                                  # shutdown: spool-down
         x = model.steady_state(u) * (1 + 0.05 * rng.standard_normal(N_STATE))
         x[5:] = rng.normal(0, 0.05, 6) * [100, 100, 1, 1, 1, 1000]
         dt = rng.uniform(0.001, 0.5)

@@ -193,9 +193,10 @@ class Diagnoser:
         yl, vl = y.tolist(), valid.tolist()
         last, rep, lvt = self._last_y, self._repeat, self._last_valid_t
         stuck_l, long_invalid, use_l = [False] * 5, False, [False] * 5
+        live = u[0] in STEADY_MODES          # a sensor at a floor (fuel 0 in shutdown) repeats legitimately
         for i in range(5):
             if vl[i]:
-                rep[i] = rep[i] + 1 if yl[i] == last[i] else 0
+                rep[i] = rep[i] + 1 if (live and yl[i] == last[i]) else 0
                 last[i] = yl[i]
                 lvt[i] = t
                 stuck_l[i] = rep[i] >= self.stuck_samples

@@ -180,6 +180,23 @@ def fit_tau_n(runs: list[_Run], curve: np.ndarray, n_grid: np.ndarray) -> float:
     return float(best[1])
 
 
+def fit_spool_down(runs: list[_Run]) -> tuple[float, float]:
+    """(c, d) of dN/dt = -(c N^2 + d N) by least squares on the smoothed speed while unfuelled."""
+    A_all, b_all = [], []
+    for r in runs:
+        sel = np.isin(r.u[:, U_MODE], (0.0, 6.0)) & (r.ys[:, 0] > 2000.0)
+        dn = np.gradient(r.ys[:, 0], r.t)
+        ok = sel & np.isfinite(dn)
+        n = r.ys[ok, 0]
+        A_all.append(np.column_stack([n * n, n]))
+        b_all.append(-dn[ok])
+    A, b = np.vstack(A_all), np.concatenate(b_all)
+    if len(b) < 10:
+        return 6.6e-6, 0.0066
+    c, d = np.linalg.lstsq(A, b, rcond=None)[0]
+    return float(max(c, 1e-9)), float(max(d, 1e-4))
+
+
 def calibrate(runs: list[list[MeasurementVector]], base: ModelParams | None = None,
               grid: np.ndarray | None = None) -> ModelParams:
     """All coefficients of the model from healthy runs (see the module docstring)."""
@@ -193,9 +210,10 @@ def calibrate(runs: list[list[MeasurementVector]], base: ModelParams | None = No
     (p0, p1, p2), tau_p = fit_lagged(rs, 2, grid)
     (v0, v2), tau_v = fit_lagged(rs, 4, grid)
     curve = start_curve(rs)
+    spool_c, spool_d = fit_spool_down(rs)
     tau_n = fit_tau_n(rs, curve, grid)
     kw = dict(w0=w0, w1=w1, e0=e0, et=et, e1=e1, eb=eb, el=el, p0=p0, p1=p1, p2=p2, v0=v0, v2=v2,
-              tau_w=tau_w, tau_t=tau_t, tau_p=tau_p, tau_v=tau_v, tau_n=tau_n)
+              tau_w=tau_w, tau_t=tau_t, tau_p=tau_p, tau_v=tau_v, tau_n=tau_n, spool_c=spool_c, spool_d=spool_d)
     return replace(base, start_curve=tuple(round(float(c), 1) for c in curve),
                    **{k: float(v) for k, v in kw.items()})
 

@@ -45,6 +45,12 @@ L = generator_load / load_ref, B = bleed_demand / 100)::
     s_P = p0 + p1 Nr + p2 Nr^2 + dP                           oil pump on spool speed
     s_V = v0 + v2 Nr^2 + dV                                   imbalance force ~ speed^2
 
+In OFF and SHUTDOWN the spool runs down against drag, dN/dt = -(c N^2 + d N), solved exactly::
+
+    N' = N e / (1 + (c/d) N (1 - e)),  e = exp(-d dt)
+
+and the EGT schedule loses its fuelled offset: s_T = T_in + e1 q + dT (EGT falls to the inlet).
+
 and the measurement (linear, so H is constant)::
 
     h(x) = [N + bN, T, P, W, V]
@@ -75,6 +81,7 @@ IN, IT, IP, IW, IV, IDT, IDP, IETA, IDV, IA, IBN = range(N_STATE)
 # indices into u
 U_MODE, U_SP, U_CMD, U_LOAD, U_BLEED, U_STARTER, U_TIN, U_PAMB, U_TSTART = range(9)
 START_MODES = (1.0, 2.0)         # START, ACCEL (gateway.contract.MODES)
+UNFUELLED_MODES = (0.0, 6.0)     # OFF, SHUTDOWN: no fuel, the spool runs down
 P_STD = 101.325  # kPa, ISA sea level
 T_STD = 288.15   # K, ISA sea level
 
@@ -104,6 +111,8 @@ class ModelParams:
     v2: float = 3.0
     start_curve: tuple = ()      # healthy N during the start at tau = 0, 1, 2, ... s [rpm]
     deficit_from_s: float = 8.0  # the acceleration deficit acts from this tau on (after light-off) [s]
+    spool_c: float = 6.6e-6      # spool-down drag, quadratic term [1/(rpm s)]
+    spool_d: float = 0.0066      # spool-down drag, linear term [1/s]
 
     @classmethod
     def from_config(cls, table: dict) -> "ModelParams":
@@ -158,9 +167,13 @@ class ApuModel:
         pr = u[U_PAMB] / P_STD
         q = x[IW] * u[U_TIN] / (T_STD * nr * pr)
         target, starting = self.speed_target(u)
+        if u[U_MODE] in UNFUELLED_MODES:
+            t_base = u[U_TIN]
+        else:
+            t_base = p.e0 + p.et * u[U_TIN] + p.eb * u[U_BLEED] + p.el * u[U_LOAD]
         return np.array([
             target * (1.0 - x[IA]) if starting else target,
-            p.e0 + p.et * u[U_TIN] + p.e1 * q + p.eb * u[U_BLEED] + p.el * u[U_LOAD] + x[IDT],
+            t_base + p.e1 * q + x[IDT],
             p.p0 + p.p1 * nr + p.p2 * nr * nr + x[IDP],
             (1.0 + x[IETA]) * (p.w0 + p.w1 * u[U_CMD]),
             p.v0 + p.v2 * nr * nr + x[IDV],
@@ -177,7 +190,17 @@ class ApuModel:
         s = self.schedules(x, u)
         e = self.decays(dt)
         out[:5] = s + (x[:5] - s) * e
+        if u[U_MODE] in UNFUELLED_MODES:
+            out[IN] = self._spool_down(x[IN], dt)[0]
         return out
+
+    def _spool_down(self, n: float, dt: float) -> tuple[float, float]:
+        """(N', dN'/dN) of dN/dt = -(c N^2 + d N) over dt (exact)."""
+        p = self.p
+        e = math.exp(-p.spool_d * dt)
+        k = p.spool_c / p.spool_d
+        den = 1.0 + k * n * (1.0 - e)
+        return n * e / den, e / (den * den)
 
     def jacobian_f(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """F = df/dx at (x, u, dt).
@@ -200,10 +223,12 @@ class ApuModel:
         ew = math.exp(-dt / p.tau_w)
         ev = math.exp(-dt / p.tau_v)
         gn, gt, gp, gw, gv = 1.0 - en, 1.0 - et, 1.0 - ep, 1.0 - ew, 1.0 - ev
-        # N row: s_N = N_start(tau) (1 - a) while starting, N_sp otherwise
+        # N row: s_N = N_start(tau) (1 - a) while starting, N_sp otherwise; spool-down unfuelled
         target, starting = self.speed_target(u)
         F[IN, IN] = en
         F[IN, IA] = -gn * target if starting else 0.0
+        if u[U_MODE] in UNFUELLED_MODES:
+            F[IN, IN] = self._spool_down(x[IN], dt)[1]
         # T row: s_T = e0 + et T_in + e1 W theta_in / (Nr pr) + eb B + el L + dT
         F[IT, IT] = et
         F[IT, IW] = gt * p.e1 / (nr * pr)
@@ -236,11 +261,15 @@ class ApuModel:
         # F's diagonal of the physical block holds e_j; s_j + (x_j - s_j) e_j
         target, starting = self.speed_target(u)
         sn = target * (1.0 - x[IA]) if starting else target
-        st = p.e0 + p.et * u[U_TIN] + p.e1 * w / (nr * pr) + p.eb * u[U_BLEED] + p.el * u[U_LOAD] + x[IDT]
+        unfuelled = u[U_MODE] in UNFUELLED_MODES
+        if unfuelled:
+            st = u[U_TIN] + p.e1 * w / (nr * pr) + x[IDT]
+        else:
+            st = p.e0 + p.et * u[U_TIN] + p.e1 * w / (nr * pr) + p.eb * u[U_BLEED] + p.el * u[U_LOAD] + x[IDT]
         sp = p.p0 + p.p1 * nr + p.p2 * nr * nr + x[IDP]
         sw = (1.0 + x[IETA]) * (p.w0 + p.w1 * u[U_CMD])
         sv = p.v0 + p.v2 * nr * nr + x[IDV]
-        out[IN] = sn + (n - sn) * F[IN, IN]
+        out[IN] = self._spool_down(n, dt)[0] if unfuelled else sn + (n - sn) * F[IN, IN]
         out[IT] = st + (x[IT] - st) * F[IT, IT]
         out[IP] = sp + (x[IP] - sp) * F[IP, IP]
         out[IW] = sw + (w - sw) * F[IW, IW]
