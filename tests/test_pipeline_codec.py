@@ -158,3 +158,12 @@ def test_packer_equals_cantools_encode(data):
     ours = bytes(_Packer(m).pack(values))
     ref = m.encode(values, strict=False, padding=False)
     assert ours == ref
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=st.binary(min_size=8, max_size=8), data_id=st.integers(0, 255))
+def test_crc_ok_fast_path_equals_cantools(payload, data_id):
+    from gateway.codec.e2e import crc_ok
+    good = bytes([compute_profile2_crc(payload, data_id)]) + payload[1:]
+    assert crc_ok(good, data_id)
+    assert not crc_ok(bytes([good[0] ^ 0x01]) + good[1:], data_id)

@@ -69,6 +69,44 @@ class _MessagePlan:
                 s.name, s.start, (1 << s.length) - 1, float(s.scale), float(s.offset),
                 None if s.minimum is None else float(s.minimum),
                 None if s.maximum is None else float(s.maximum), na, keep_raw))
+        self.unpack = self._compile() if self.fast else None
+
+    def _compile(self):
+        """One straight-line function per message: shifts, masks, scaling and range checks as constants.
+
+        Generated from the DBC's numbers only (names go in as repr'd string literals), so no text
+        from the DBC is executed as code.
+        """
+        lines = ["def unpack(w, values, invalid):"]
+        for s in self.signals:
+            key = repr(s.name)
+            lines.append(f"    r = (w >> {int(s.start)}) & {int(s.mask)}")
+            if s.keep_raw:
+                lines.append(f"    values[{key}] = r")
+                continue
+            if s.not_available is not None:
+                lines.append(f"    if r == {int(s.not_available)}:")
+                lines.append(f"        values[{key}] = None; invalid[{key}] = 'not_available'")
+                lines.append("    else:")
+                ind = "        "
+            else:
+                ind = "    "
+            lines.append(f"{ind}v = r * {s.factor!r} + {s.offset!r}")
+            conds = []
+            if s.minimum is not None:
+                conds.append(f"v < {s.minimum - 1e-9!r}")
+            if s.maximum is not None:
+                conds.append(f"v > {s.maximum + 1e-9!r}")
+            if conds:
+                lines.append(f"{ind}if {' or '.join(conds)}:")
+                lines.append(f"{ind}    values[{key}] = None; invalid[{key}] = 'out_of_range'")
+                lines.append(f"{ind}else:")
+                lines.append(f"{ind}    values[{key}] = v")
+            else:
+                lines.append(f"{ind}values[{key}] = v")
+        namespace: dict = {}
+        exec(compile("\n".join(lines), f"<decode {self.name}>", "exec"), {}, namespace)  # noqa: S102
+        return namespace["unpack"]
 
 
 class FastDecoder:
@@ -99,23 +137,7 @@ class FastDecoder:
                 return out
             out.counter = data[1] & 0x0F
         if plan.fast:
-            raw_all = int.from_bytes(data, "little")
-            values = out.values
-            for s in plan.signals:
-                raw = (raw_all >> s.start) & s.mask
-                if s.keep_raw:
-                    values[s.name] = raw
-                    continue
-                if raw == s.not_available:
-                    values[s.name] = None
-                    out.invalid[s.name] = "not_available"
-                    continue
-                v = raw * s.factor + s.offset
-                if (s.minimum is not None and v < s.minimum - 1e-9) or (s.maximum is not None and v > s.maximum + 1e-9):
-                    values[s.name] = None
-                    out.invalid[s.name] = "out_of_range"
-                    continue
-                values[s.name] = v
+            plan.unpack(int.from_bytes(data, "little"), out.values, out.invalid)
             return out
         try:
             decoded = plan.message.decode(bytes(data), decode_choices=False, scaling=True)

@@ -21,6 +21,9 @@ def _table() -> bytes:
 
 
 CRC8H2F_TABLE = _table()
+# Two bytes per lookup: TABLE2[(crc ^ a) << 8 | b] = TABLE[TABLE[crc ^ a] ^ b]. An 8-byte frame's CRC
+# (bytes 1..7 and the data id) is then four lookups instead of eight.
+CRC8H2F_TABLE2 = bytes(CRC8H2F_TABLE[CRC8H2F_TABLE[i >> 8] ^ (i & 0xFF)] for i in range(65536))
 
 
 def crc8h2f(data: bytes | bytearray | memoryview, data_id: int) -> int:
@@ -41,6 +44,13 @@ def protect(payload: bytearray, data_id: int, counter: int) -> bytearray:
 
 
 def crc_ok(payload: bytes | bytearray, data_id: int) -> bool:
+    if len(payload) == 8:  # the DBC's frames: unrolled, two bytes per lookup
+        t2 = CRC8H2F_TABLE2
+        c = t2[((0xFF ^ payload[1]) << 8) | payload[2]]
+        c = t2[((c ^ payload[3]) << 8) | payload[4]]
+        c = t2[((c ^ payload[5]) << 8) | payload[6]]
+        c = t2[((c ^ payload[7]) << 8) | (data_id & 0xFF)]
+        return payload[0] == c ^ 0xFF
     return len(payload) >= 2 and payload[0] == crc8h2f(memoryview(payload)[1:], data_id)
 
 
