@@ -139,7 +139,8 @@ class Diagnoser:
         self.signature = SignatureTracker(
             np.asarray(sc["scale"], float), float(sc["tau_ref_s"]), float(sc["tau_ref_transient_s"]),
             float(sc["transient_hold_s"]), float(sc["setpoint_step_rpm"]), float(sc["load_step_kw"]),
-            float(sc["bleed_step_pct"]), float(sc["freeze_below_healthy"]), float(sc["warmup_s"]))
+            float(sc["bleed_step_pct"]), float(sc["freeze_below_healthy"]), float(sc["warmup_s"]),
+            float(sc["settle_s"]), bool(sc["carry_over"]))
         self.catalogue = FaultCatalogue.default()
         self.alarms = AlarmLatch(float(ac["raise_s"]), float(ac["clear_s"]), float(ac["clear_probability"]),
                                  float(ac["advisory_probability"]), self.catalogue)

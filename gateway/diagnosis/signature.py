@@ -20,8 +20,11 @@ What is done instead:
        s_k = (theta_k - theta_ref_k) / scale
        theta_ref_k = theta_ref_{k-1} + (theta_k - theta_ref_{k-1}) (1 - exp(-dt / tau))
 
-   outside the steady modes (start, shutdown) theta_ref = theta; tau = tau_ref_transient_s for
-   transient_hold_s after mode changes and set-point/load/bleed steps (the mismatch moves there, and the reference follows it quickly) and
+   outside the steady modes (start, shutdown) and for settle_s after entering them,
+   theta_ref = theta; for transient_hold_s after a set-point/load/bleed step or a change
+   between steady modes theta_ref = theta - c, with c = theta - theta_ref just before the
+   step (the mismatch moves with the operating point, the deviation a fault had built up
+   is carried across; with carry_over = false the reference follows with tau_ref_transient_s) (the mismatch moves there, and the reference follows it quickly) and
    tau = tau_ref_s (tens of seconds) in steady operation; the reference is frozen while
    the healthy posterior is below freeze_below_healthy (a fault being detected is never
    learned as normal). A fault that starts mid-run is a change over a ramp of seconds:
@@ -54,7 +57,8 @@ class SignatureTracker:
 
     def __init__(self, scale: np.ndarray, tau_ref_s: float, tau_ref_transient_s: float,
                  transient_hold_s: float, setpoint_step_rpm: float, load_step_kw: float,
-                 bleed_step_pct: float, freeze_below_healthy: float, warmup_s: float = 5.0):
+                 bleed_step_pct: float, freeze_below_healthy: float, warmup_s: float = 5.0,
+                 settle_s: float = 5.0, carry_over: bool = True):
         self.scale = np.asarray(scale, float)
         self.tau_ref_s = tau_ref_s
         self.tau_ref_transient_s = tau_ref_transient_s
@@ -62,12 +66,16 @@ class SignatureTracker:
         self.steps = np.array([setpoint_step_rpm, load_step_kw, bleed_step_pct])
         self.freeze_below_healthy = freeze_below_healthy
         self.warmup_s = warmup_s
+        self.settle_s = settle_s
         self._t0: float | None = None
         self.reference: np.ndarray | None = None
         self.signature = np.zeros(len(SIGNATURE_NAMES))
         self._u_last: np.ndarray | None = None
         self._mode_last = None
         self._transient_until = -math.inf
+        self._settle_until = -math.inf
+        self._carry = np.zeros(len(SIGNATURE_NAMES))
+        self.carry_over = carry_over
         self.transient = True
 
     def step(self, t: float, dt: float, x: np.ndarray, u: np.ndarray, p_healthy: float) -> np.ndarray:
@@ -75,8 +83,12 @@ class SignatureTracker:
         uop = np.array([u[U_SP], u[U_LOAD], u[U_BLEED]])
         mode = u[U_MODE]
         if self._u_last is not None and (np.any(np.abs(uop - self._u_last) > self.steps) or mode != self._mode_last):
+            if t >= self._transient_until and self.reference is not None:
+                self._carry = theta - self.reference        # the deviation built up before the step
             self._transient_until = t + self.transient_hold_s
             self._u_last = uop
+        if mode != self._mode_last and mode in STEADY_MODES and self._mode_last not in STEADY_MODES:
+            self._settle_until = t + self.settle_s          # just out of the start: theta converging
         if self._u_last is None:
             self._u_last = uop
         self._mode_last = mode
@@ -85,11 +97,15 @@ class SignatureTracker:
         if self.reference is None:
             self.reference = theta.copy()
             self._t0 = t
-        if t - self._t0 < self.warmup_s or not steady:
+        if t - self._t0 < self.warmup_s or not steady or t < self._settle_until:
             # converging from the first sample, or starting / shutting down: the schedules are
             # least exact there and the catalogued faults (but hung_start) are steady-state
             # ones, so the reference follows the health estimates at once
             self.reference[:] = theta
+        elif t < self._transient_until and self.carry_over:
+            # operating-point step: the mismatch moves with it, so the reference follows theta,
+            # less the deviation accumulated before the step (a fault's progress survives it)
+            self.reference[:] = theta - self._carry
         elif p_healthy >= self.freeze_below_healthy:
             tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
             self.reference += (theta - self.reference) * (1.0 - math.exp(-dt / tau))
