@@ -18,6 +18,7 @@ What every case asserts:
 from __future__ import annotations
 
 import copy
+import os
 import math
 import tempfile
 from collections import Counter
@@ -35,6 +36,13 @@ from test_reliability_helpers import (DB, GW_IDS, MSG, engine_faults, feed, fram
                                       mcap_round_trip, new_pipeline, steady_frames)
 
 ENGINE_STATES = {"CAUTION", "WARNING"}
+# APUGW_RELIABILITY_SCALE=10 runs ten times as many hypothesis examples (a longer hunt; default keeps the
+# file at about 30 s on 2 cores)
+SCALE = float(os.environ.get("APUGW_RELIABILITY_SCALE", "1"))
+
+
+def n(examples: int) -> int:
+    return max(1, int(examples * SCALE))
 WARM_S = 6.0           # past the diagnoser's warm-up (signature.warmup_s = 5 s): a fault could be raised
 TAIL_S = 1.0           # healthy traffic after the warm-up into which bad frames are spliced
 DBC_IDS = {(m.frame_id, m.is_extended_frame) for m in DB.messages}
@@ -309,7 +317,7 @@ def assert_no_engine_fault(health: list[dict]) -> None:
 
 # ----------------------------------------------------------------------------- property tests
 
-@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=n(1400), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(case=spliced())
 def test_spliced_bad_frames_are_kept_counted_and_never_an_engine_fault(case):
     frames, want, kinds = case
@@ -325,7 +333,7 @@ def test_spliced_bad_frames_are_kept_counted_and_never_an_engine_fault(case):
     assert_no_engine_fault(sink.records.get("/apu/health", []))
 
 
-@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=n(500), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(frames=st.lists(st.builds(
     lambda fid, ext, data, fd, rtr, err, dt: can.Message(
         timestamp=1000.0 + dt, arbitration_id=fid & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
@@ -344,7 +352,7 @@ def test_arbitrary_frames_on_a_fresh_pipeline_never_raise_and_are_all_kept(frame
     assert_no_engine_fault(p.sink.records.get("/apu/health", []))
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=n(100), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(case=spliced(max_bad=4))
 def test_spliced_bad_frames_survive_an_mcap_round_trip(case):
     frames, want, kinds = case
@@ -699,7 +707,7 @@ def every_kind(draw):
     return Case(frames, want, kinds)
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=n(10), deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                   HealthCheck.function_scoped_fixture])
 @given(case=every_kind())
 def test_every_kind_at_once_round_trips_through_mcap(case, tmp_path):
