@@ -123,6 +123,8 @@ class Pipeline:
         self.ecu_names = set(ECU_MESSAGES)
         self.ecu_ids = {(db.get_message_by_name(n).frame_id, False) for n in ECU_MESSAGES}
         self.silence_timeout = c["silence_timeout_s"]
+        self.max_gap_s = a["max_gap_s"]
+        self._epoch_candidate: float | None = None
         self.stuck_limit = int(c["stuck_counter_frames"])
         self.periods = {"health": tx["health_period_s"], "probs": tx["probabilities_period_s"],
                         "est": tx["estimates_period_s"], "heartbeat": tx["heartbeat_period_s"],
@@ -144,6 +146,7 @@ class Pipeline:
         # exactly the vectors the method sees
         self.observers: list = []
         self.log = None                # the shell's McapLog, if any: its health shows in stats and heartbeat
+        self.diagnoser.set_comm_ok(False, -math.inf)  # no ECU seen yet: COMM_FAULT until it is complete
         self._comm_next = -math.inf    # comm supervision runs every 10 ms of frame time, not per frame
         self._register_channels()
 
@@ -165,12 +168,30 @@ class Pipeline:
         st = self.stats
         st.frames_rx += 1
         t = msg.timestamp
-        if self.started_t is None:
+        time_ok = True
+        if t - t != 0.0:  # NaN or infinite: kept in the log and checked, but unusable for anything timed
+            st.errors["timestamp_invalid"] += 1
+            time_ok = False
+            t = self.now
+        elif self.started_t is None:
             self.started_t = t
-        if t < self.now - 1e-3:
-            st.errors["timestamp_backwards"] += 1
-        elif t > self.now:
-            self.now = t
+        if time_ok and self.now != -math.inf and abs(t - self.now) > self.max_gap_s:
+            # A jump of the time base. One frame stamped far off (a corrupted timestamp) must not move
+            # the clock for good (its checks still run, its values are not used); a new time base
+            # (the ECU restarted, logs concatenated) is believed when the next frame confirms it.
+            cand = self._epoch_candidate
+            if cand is None or abs(t - cand) > self.max_gap_s:
+                self._epoch_candidate = t
+                st.errors["timestamp_backwards" if t < self.now else "timestamp_jump"] += 1
+                time_ok = False
+            else:
+                self._new_time_base(t)
+        if time_ok:
+            self._epoch_candidate = None
+            if t < self.now - 1e-3:
+                st.errors["timestamp_backwards"] += 1
+            elif t > self.now:
+                self.now = t
         if msg.is_error_frame:
             st.errors["error_frame"] += 1
             return self._schedule(self.now)
@@ -204,6 +225,8 @@ class Pipeline:
                     return self._schedule(self.now)
         for kind in frame.invalid.values():
             st.errors[kind] += 1
+        if not time_ok:
+            return self._schedule(self.now)
         st.decoded += 1
         if frame.name in self.ecu_names:
             self.last_good[frame.name] = t
@@ -213,6 +236,20 @@ class Pipeline:
             out.extend(self._step(vector))
         out.extend(self._schedule(self.now))
         return out
+
+    def _new_time_base(self, t: float) -> None:
+        """Frame time jumped and the jump was confirmed: restart everything that is timed by it."""
+        self.event(t, "time_base", f"frame time jumped from {self.now:.3f} s to {t:.3f} s; timing restarted")
+        self.now = t
+        a = self.assembler
+        a.clock = -math.inf
+        a.last_step_t = None
+        for arr in a.times:
+            arr[:] = -math.inf
+        self.last_good.clear()
+        self.next_due = {k: None for k in self.periods}
+        self._comm_next = -math.inf
+        self._stats_prev_t = None
 
     def tick(self, now: float) -> list[can.Message]:
         """Time passes with no frame (live): notices a silent ECU and keeps the periodic frames going."""

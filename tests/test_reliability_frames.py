@@ -570,9 +570,6 @@ def test_a_gap_in_traffic_is_comm_fault_then_back_to_normal():
     assert "comm_fault" in kinds and kinds[-1] == "comm_ok"
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline.py on_frame: one frame stamped far in the future moves "
-                   "the frame clock there for good; every later good frame is 'backwards', the assembler "
-                   "never steps again and the gateway stays in COMM_FAULT until real time catches up")
 def test_one_frame_with_a_bogus_future_timestamp_does_not_stall_diagnosis():
     k = 30
     frames = list(LONG)
@@ -601,10 +598,6 @@ def test_nan_timestamps_round_trip_through_mcap():
     assert [frame_key(m) for m in rx] == [frame_key(m) for m in frames]
 
 
-@pytest.mark.xfail(strict=True, raises=Exception, reason=(
-    "gateway/recording/writer.py McapLog.frame: a timestamp before 1970 or after 2554 (log time outside "
-    "0..2**64 ns) makes the mcap record packer raise struct.error out of frame(), so Pipeline.on_frame "
-    "raises and the live loop ends; the NaN branch (host time, ts_src host) should cover it"))
 @pytest.mark.parametrize("t", [-1.0, -1e9, 2e10])
 def test_a_timestamp_outside_the_mcap_range_does_not_break_the_log(tmp_path, t):
     frames = list(TAIL[:40])
@@ -695,7 +688,7 @@ def every_kind(draw):
     """TAIL with one bad frame of every kind (in a random order), 8 ECU frames apart."""
     kinds = draw(st.permutations([k for k in MUTATIONS]))
     frames, want = [], Counter()
-    plan = dict(zip(ECU_POSITIONS[3::8], kinds))
+    plan = dict(zip(ECU_POSITIONS[20::8], kinds))   # past the first frame of every message
     assert len(plan) == len(kinds)
     for i, f in enumerate(TAIL):
         if i in plan:
@@ -725,11 +718,6 @@ def test_every_kind_at_once_round_trips_through_mcap(case, tmp_path):
     assert_no_engine_fault(health)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "gateway/pipeline.py Pipeline.__init__ sets comm_ok = False but never tells the Diagnoser, whose "
-    "AlarmLatch starts with comm_ok = True: until every ECU message has been seen each vector reports "
-    "NORMAL and _schedule flips it back to COMM_FAULT, so GW_HealthStatus flaps NORMAL/COMM_FAULT every "
-    "20 ms. Fix: self.diagnoser.set_comm_ok(False, -math.inf) in __init__"))
 def test_incomplete_ecu_traffic_from_the_start_is_comm_fault_and_never_normal():
     # only APU_EngineData1: Control and Ambient never arrive
     frames = [f for f in steady_frames(1.0, seed=2) if ecu_name(f) == "APU_EngineData1"]

@@ -55,6 +55,7 @@ _NS = 1_000_000_000
 _B = ("false", "true")
 _DIRECTIONS = ("rx", "tx")
 _TS_SOURCES = ("bus", "recorded", "host")
+_MAX_T = 1.8e10  # s: MCAP log times are unsigned 64-bit ns (up to year 2554)
 
 
 def _version(dist: str) -> str:
@@ -330,7 +331,7 @@ class McapLog:
                 self.log_errors += 1
             return
         t = msg.timestamp
-        if t - t != 0.0:  # NaN or infinity: JSON and MCAP cannot carry it
+        if t - t != 0.0 or not 0.0 <= t < _MAX_T:  # NaN, infinity, or outside MCAP's unsigned ns
             t = time.time()
             ts_source = "host"
         suffix = self._suffix.get((direction, ts_source))
@@ -396,7 +397,7 @@ class McapLog:
         if "t" not in obj:
             obj = {"t": t, **obj}
         payload = dumps(obj)
-        if t - t != 0.0:
+        if t - t != 0.0 or not 0.0 <= t < _MAX_T:
             t = time.time()
         ns = int(t * _NS)
         with self._lock:
