@@ -333,7 +333,7 @@ class TrendMonitor:
         act["last_text_ttl"] = -1.0 if ttl is None else ttl
         unit = {"egt_offset": "K", "oil_offset": "kPa", "vib_excess": "mm/s", "fuel_metering": ""}[rec["parameter"]]
         head = (f"t={rec['t']:.1f} s forecast {rec['fault']}: {rec['parameter']} {rec['magnitude']:+.3g} {unit} "
-                f"above its pre-fault level")
+                f"from its pre-fault level")
         if rec["status"] == "at_limit":
             self._events.append(head + f", at its limit {rec['limit']:.3g} {unit}")
         elif ttl is None:

@@ -61,7 +61,18 @@ class SimCommand:
                        help="timestamp of the first frame (default 0 for files, now for a bus)")
         p.add_argument("--apu-type", default="apu131", help="APU type (sim/types/NAME.toml) or a .toml path")
         p.add_argument("--dbc", help="DBC file (default: the shipped dbc/apu.dbc)")
-        p.add_argument("-o", "--output", metavar="FILE", help="write to FILE (.mcap .log .asc .blf) instead of a bus")
+        p.add_argument("-o", "--output", metavar="FILE", help="write to FILE (.mcap .log .asc .blf) instead of a bus; "
+                       "with --cycles a directory (DIR/cycle_0000.mcap ...) or a pattern with {cycle} (e.g. "
+                       "logs/sn1_{cycle:04d}.mcap)")
+        g = p.add_argument_group("degradation (N consecutive cycles of one unit, sim.degrade)")
+        g.add_argument("--cycles", type=int, metavar="N", help="write N consecutive cycles of one unit (needs -o)")
+        g.add_argument("--degrade", choices=("turbine", "oil_pump", "bearing"),
+                       help="health parameter that worsens every cycle: turbine (egt_overtemp, K), oil_pump "
+                            "(oil_pressure_drop, kPa), bearing (high_vibration, mm/s)")
+        g.add_argument("--rate", type=_float("--rate"), metavar="X",
+                       help="magnitude added per cycle, in the fault's unit (with --degrade)")
+        g.add_argument("--scatter", type=_float("--scatter"), default=1.0, metavar="S",
+                       help="cycle-to-cycle scatter of the magnitude, sd in cycles' worth of --rate (default 1)")
         add_bus_arguments(p)
 
     def _scenario(self, args: argparse.Namespace, t0: float) -> Scenario:
@@ -76,6 +87,8 @@ class SimCommand:
                         drop_rate=args.drop_rate, t0=t0, apu_type=args.apu_type)
 
     def run(self, args: argparse.Namespace) -> int:
+        if args.cycles is not None or args.degrade is not None or args.rate is not None:
+            return self._cycles(args)
         if args.output:
             return self._to_file(args)
         try:
@@ -83,6 +96,60 @@ class SimCommand:
         except RuntimeError as exc:
             print(f"apugw sim: error: {exc}", file=sys.stderr)
             return 1
+
+    # ------------------------------------------------------------------ degradation cycles
+    def _cycles(self, args: argparse.Namespace) -> int:
+        from sim.degrade import Degradation, degradation_plan
+        if args.cycles is None or args.degrade is None or args.rate is None:
+            raise UsageError("--cycles N, --degrade turbine|oil_pump|bearing and --rate X go together")
+        if not args.output:
+            raise UsageError("--cycles: give -o DIR or -o PATTERN with {cycle} (e.g. logs/deg_{cycle:04d}.mcap)")
+        if args.fault != "healthy" or args.onset is not None or args.magnitude is not None or args.ramp is not None:
+            raise UsageError("--cycles: the fault comes from --degrade (onset 0, magnitude growing by --rate)")
+        out = args.output
+        if "{" in out:
+            try:
+                paths = [Path(out.format(cycle=i)) for i in range(args.cycles)]
+            except (KeyError, IndexError, ValueError) as exc:
+                raise UsageError(f"-o {out}: the pattern may only use {{cycle}} (e.g. x_{{cycle:04d}}.mcap): {exc}") from None
+            if len(set(paths)) != len(paths):
+                raise UsageError(f"-o {out}: the pattern gives the same file for two cycles; put {{cycle}} in it")
+        else:
+            if Path(out).suffix.lower() in FILE_SUFFIXES:
+                raise UsageError(f"-o {out}: with --cycles give a directory or a pattern with {{cycle}}")
+            paths = [Path(out) / f"cycle_{i:04d}.mcap" for i in range(args.cycles)]
+        for p in paths:
+            if p.suffix.lower() != ".mcap":
+                raise UsageError(f"-o {out}: degradation cycles are written as .mcap (with /sim/labels), not {p.suffix!r}")
+        d = Degradation(args.degrade, args.rate, args.cycles, seed=args.seed,
+                        duration_s=args.duration if args.duration != DEFAULT_DURATION_S else 70.0,
+                        scatter=args.scatter, mismatch=args.mismatch, noise_scale=args.noise_scale,
+                        apu_type=args.apu_type)
+        plan = degradation_plan(d)
+        from gateway.recording import McapLog
+        from gateway.recording import schemas
+        dbc = args.dbc or default_dbc_path()
+        for (sc, extra), path in zip(plan.cycles, paths):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            run = ScenarioRun(sc, args.dbc)
+            with McapLog(path, dbc_path=dbc, metadata={"scenario": scenario_dict(run.scenario)}) as log:
+                log.add_channel("/sim/truth", schemas.sim_truth())
+                log.add_channel("/sim/labels", schemas.sim_labels())
+                for kind, obj in run:
+                    if kind == "frame":
+                        log.frame(obj, direction="rx", ts_source="recorded")
+                    else:
+                        log.json("/sim/truth", obj["t"], obj)
+                labels = dict(run.labels)
+                labels.update(extra)
+                log.json("/sim/labels", labels["t"], labels)
+                if log.failed:
+                    print(f"apugw sim: error: {path}: {log.error}", file=sys.stderr)
+                    return 1
+        print(f"apugw sim: {args.cycles} cycles of unit seed {args.seed}, {args.degrade} +{args.rate:g}/cycle, "
+              f"limit reached at cycle {plan.life_cycles:.1f} (magnitude {plan.limit_magnitude:.4g}) -> "
+              f"{paths[0].parent}", file=sys.stderr)
+        return 0
 
     # ------------------------------------------------------------------ file
     def _to_file(self, args: argparse.Namespace) -> int:
