@@ -258,10 +258,6 @@ def test_unwritable_log_path_is_exit_2_naming_it(tmp_path, capsys):
     assert str(bad) in err and "writable" in err
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "gateway/commands/run.py RunCommand.run opens the bus before open_log, so an unwritable --log is found "
-    "after the bus was opened (and that bus is never shut down); open the log first (or check its "
-    "directory) and unlink it if the bus then fails"))
 def test_unwritable_log_path_is_found_before_the_bus(tmp_path, capsys, monkeypatch):
     calls = []
     real = run_cmd.open_bus

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 from gateway.bus import add_bus_arguments, bus_kwargs, open_bus
 from gateway.commands.common import add_common_arguments, default_log_path, load_inputs, open_log
@@ -38,10 +39,17 @@ examples:
     def run(self, args) -> int:
         db, dbc_path, cfg = load_inputs(args)
         kw = bus_kwargs(args)
-        bus = open_bus(**kw)  # opened once up front so a bad interface fails before the log exists
         log_path = None if args.no_log else (args.log or default_log_path("run"))
+        # the log first: an unwritable path is found before anything touches the bus
         log = open_log(log_path, dbc_path, cfg, {"mode": "live", "bus": repr(kw), "unit": args.unit or "",
                                                  "listen_only": str(args.listen_only)})
+        try:
+            bus = open_bus(**kw)
+        except BaseException:
+            if log is not None:  # nothing was recorded: leave no empty log behind
+                log.close()
+                Path(log.path).unlink(missing_ok=True)
+            raise
         timeline = TimelineSink()
         sink = TeeSink(log if log is not None else NullSink(), timeline)
         pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus")
