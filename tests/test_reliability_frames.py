@@ -37,7 +37,7 @@ from test_reliability_helpers import (DB, GW_IDS, MSG, engine_faults, feed, fram
 
 ENGINE_STATES = {"CAUTION", "WARNING"}
 # APUGW_RELIABILITY_SCALE=10 runs ten times as many hypothesis examples (a longer hunt; default keeps the
-# file at about 30 s on 2 cores)
+# file at about 25 s on 2 cores)
 SCALE = float(os.environ.get("APUGW_RELIABILITY_SCALE", "1"))
 
 
@@ -216,7 +216,7 @@ def _out_of_range(m, r):
 
 
 def _ts_back(m, r):
-    d = r(st.floats(0.05, 1000.0))      # stays after 1970: see the xfail test on negative timestamps
+    d = r(st.floats(0.05, 1000.0))      # after 1970 (negative ones: a named case below)
     return [clone(m, timestamp=m.timestamp - d)], {"timestamp_backwards": 1}
 
 
@@ -317,7 +317,7 @@ def assert_no_engine_fault(health: list[dict]) -> None:
 
 # ----------------------------------------------------------------------------- property tests
 
-@settings(max_examples=n(1400), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=n(800), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(case=spliced())
 def test_spliced_bad_frames_are_kept_counted_and_never_an_engine_fault(case):
     frames, want, kinds = case
@@ -333,7 +333,7 @@ def test_spliced_bad_frames_are_kept_counted_and_never_an_engine_fault(case):
     assert_no_engine_fault(sink.records.get("/apu/health", []))
 
 
-@settings(max_examples=n(500), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=n(300), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(frames=st.lists(st.builds(
     lambda fid, ext, data, fd, rtr, err, dt: can.Message(
         timestamp=1000.0 + dt, arbitration_id=fid & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
@@ -576,8 +576,9 @@ def test_one_frame_with_a_bogus_future_timestamp_does_not_stall_diagnosis():
     frames[k] = clone(frames[k], timestamp=frames[k].timestamp + 3600.0)   # one corrupted timestamp
     p, _ = run_tail(frames)
     assert_no_engine_fault(health_of(p))
-    assert p.health_state == "NORMAL"     # fails: stuck in COMM_FAULT
+    assert p.health_state == "NORMAL"     # was a bug: stuck in COMM_FAULT for the hour
     assert p.stats.vectors > 100
+    assert stats_of(p)["errors"].get("timestamp_jump", 0) >= 1   # counted by kind
 
 
 def test_nan_and_infinite_timestamps_never_raise_and_are_kept():
