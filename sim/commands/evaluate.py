@@ -154,13 +154,17 @@ def aggregate(results: list[dict], proto, cfg, wall: float) -> dict:
         outcomes = [CycleOutcome(**r["outcomes"][m]) for r in results]
         per[m] = summarise(outcomes, proto.beta if m == "method" else None, labels)
     rmse = {}
+    # Table 1 is the accuracy of the estimate against truth on healthy cycles: on a faulty cycle a
+    # sensor fault makes the "raw" error the injected bias, which is not measurement noise
+    healthy = [r for r in results if not r["spec"]["fault"]] or results
     for n in ("rotor_speed", "egt", "oil_pressure"):
-        sse = sum(r["rmse"][n]["sse"] for r in results)
-        sse_e = sum(r["rmse"][n]["sse_ekf"] for r in results)
-        cnt = sum(r["rmse"][n]["n"] for r in results)
+        sse = sum(r["rmse"][n]["sse"] for r in healthy)
+        sse_e = sum(r["rmse"][n]["sse_ekf"] for r in healthy)
+        cnt = sum(r["rmse"][n]["n"] for r in healthy)
         raw = math.sqrt(sse / cnt) if cnt else float("nan")
         ekf = math.sqrt(sse_e / cnt) if cnt else float("nan")
-        rmse[n] = {"raw": raw, "ekf": ekf, "reduction_pct": 100 * (1 - ekf / raw) if raw else float("nan")}
+        rmse[n] = {"raw": raw, "ekf": ekf, "reduction_pct": 100 * (1 - ekf / raw) if raw else float("nan"),
+                   "samples": cnt, "cycles": len(healthy)}
     main = per.pop("method")
     keys = ("accuracy", "sensitivity", "specificity", "ppv", "npv", "auc", "isolation_accuracy", "confusion",
             "detection_delay_s", "false_alarms_per_hour", "roc_paper_range", "isolation_confusion", "roc")
@@ -241,6 +245,9 @@ def render_markdown(r: dict) -> str:
         L.append("Fault magnitudes drawn: " + "; ".join(f"{k} {v['min']:.3g}..{v['max']:.3g}"
                                                       for k, v in r["fault_ranges"].items()) + ".\n")
     L.append("## Table 1: RMSE against truth, raw measurement vs EKF\n")
+    first = next(iter(r["rmse"].values()), {})
+    L.append(f"Over the {first.get('cycles', '?')} healthy cycles, every measurement vector "
+             f"({first.get('samples', 0):,} per parameter), truth interpolated at the vector's time.\n")
     L.append("| parameter | raw | EKF | reduction | paper raw | paper EKF | paper reduction |")
     L.append("|---|---|---|---|---|---|---|")
     for n, v in r["rmse"].items():

@@ -1,0 +1,76 @@
+"""`apugw evaluate` on a small protocol, on two seeds, under mismatch, frame loss and jitter.
+
+The same configuration must hold on both seeds (nothing is chosen per seed); the JSON has the
+fields the issue names; frames.decoded shows the CAN path was taken.
+"""
+
+import json
+import math
+
+import pytest
+
+from gateway.cli import main
+
+SEEDS = (11, 12)
+CYCLES, FAULTY, DURATION, DROP = 8, 4, 120.0, 0.02
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    out = {}
+    for seed in SEEDS:
+        d = tmp_path_factory.mktemp(f"eval{seed}")
+        rc = main(["evaluate", "--cycles", str(CYCLES), "--faulty", str(FAULTY), "--seed", str(seed),
+                   "--duration", str(DURATION), "--mismatch", "0.03", "--drop-rate", str(DROP), "--jitter-ms", "3",
+                   "--jobs", "2", "--out", str(d), "--json", str(d / "copy.json")])
+        assert rc == 0
+        out[seed] = (d, json.loads((d / "results.json").read_text()))
+    return out
+
+
+def test_json_has_every_named_field_and_the_files_exist(runs):
+    for seed, (d, r) in runs.items():
+        for k in ("accuracy", "sensitivity", "specificity", "ppv", "npv", "auc", "isolation_accuracy",
+                  "false_alarms_per_hour", "wall_s"):
+            assert k in r, k
+        assert set(r["confusion"]) == {"tp", "fp", "fn", "tn"}
+        assert sum(r["confusion"].values()) == CYCLES
+        for p in ("rotor_speed", "egt", "oil_pressure"):
+            assert set(r["rmse"][p]) >= {"raw", "ekf", "reduction_pct"}
+        assert set(r["detection_delay_s"]) >= {"median", "p95"}
+        assert set(r["baselines"]) == {"threshold", "literal_bayes", "cusum", "nis_chi2"}
+        for b in r["baselines"].values():
+            assert sum(b["confusion"].values()) == CYCLES
+        assert r["protocol"]["seed"] == seed and r["protocol"]["drop_rate"] == DROP
+        assert (d / "report.md").read_text().startswith("# apu-gateway evaluation")
+        for f in ("figure1_rotor_speed_start.png", "figure2_posterior.png", "figure3_roc.png"):
+            assert (d / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert json.loads((d / "copy.json").read_text())["accuracy"] == r["accuracy"]
+
+
+def test_the_can_path_was_taken(runs):
+    for _seed, (_d, r) in runs.items():
+        fr = r["frames"]
+        # ~180 ECU frames/s per cycle, less the dropped ones; every one was decoded or counted as an error
+        expected = CYCLES * DURATION * 180 * (1 - DROP)
+        assert fr["sent"] == pytest.approx(expected, rel=0.05)
+        assert fr["decoded"] + fr["errors"] >= fr["sent"] * 0.99
+        assert fr["decoded"] >= fr["sent"] * 0.98
+
+
+def test_same_configuration_holds_on_both_seeds(runs):
+    (_d1, a), (_d2, b) = runs[SEEDS[0]], runs[SEEDS[1]]
+    assert a["config"] == b["config"]
+    for r in (a, b):
+        assert r["accuracy"] >= 0.75, r["confusion"]
+        assert r["auc"] >= 0.8
+        for p in ("rotor_speed", "egt", "oil_pressure"):
+            assert r["rmse"][p]["reduction_pct"] >= 50.0, (p, r["rmse"][p])
+    assert abs(a["accuracy"] - b["accuracy"]) <= 0.25
+
+
+def test_bad_protocol_is_exit_2(tmp_path, capsys):
+    assert main(["evaluate", "--cycles", "4", "--faulty", "9", "--out", str(tmp_path)]) == 2
+    assert "--faulty 9" in capsys.readouterr().err
+    assert main(["evaluate", "--beta", "1.5", "--out", str(tmp_path)]) == 2
+    assert "--beta" in capsys.readouterr().err
