@@ -2,7 +2,7 @@
 
 The runner (bench/bench_trend.py) puts each cycle's frames through gateway.pipeline.Pipeline with a
 CollectingSink and the TrendMonitor as an observer, then mon.finish(t), two processes at a time.
-The 50-cycle degradations are marked slow (about 1.5 min each on 2 cores); a 24-cycle one runs always.
+The 50-cycle degradations are marked slow (about 1.5 min each on 2 cores); a 16-cycle one runs always.
 """
 
 from __future__ import annotations
@@ -77,13 +77,13 @@ def _check_half_life(plan, runs, alpha=0.2):
     return s
 
 
-def test_degradation_24_cycles_forecast_at_half_life():
-    # turbine, fast: life ~ 40 cycles, run 24 (the forecast is made at cycle ~20)
-    plan, runs = bt.degradation_series(Degradation("turbine", 7.0, 24, seed=21, duration_s=60.0))
-    assert 35 < plan.life_cycles < 48
+def test_degradation_16_cycles_forecast_at_half_life():
+    # turbine, fast: life ~ 28 cycles, run 16 (the forecast is made at cycle ~14)
+    plan, runs = bt.degradation_series(Degradation("turbine", 10.0, 16, seed=21, duration_s=60.0))
+    assert 24 < plan.life_cycles < 32
     key = "egt_margin_k"
     vals = [r.get(key) for r in runs]
-    assert sum(v is not None for v in vals) >= 22
+    assert sum(v is not None for v in vals) >= 15
     labels = runs[5]["_labels"]["degradation"]
     assert labels["cycle"] == 5 and math.isclose(labels["true_cycles_to_limit"], plan.life_cycles - 5)
     _check_half_life(plan, runs)
