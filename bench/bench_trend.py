@@ -48,7 +48,6 @@ def run_cycle(item):
     from gateway.config import load_config
     from gateway.contract import load_database
     from gateway.pipeline import CollectingSink, Pipeline
-    from gateway.trend.monitor import TrendMonitor
     from sim.scenario import ScenarioRun
     sc, extra, overrides = item
     if _CFG is None or overrides:
@@ -56,13 +55,11 @@ def run_cycle(item):
         _DB = load_database()
     sink = CollectingSink(keep_frames=False, topics={"/apu/trend", "/apu/forecast"})
     pipe = Pipeline(_DB, _CFG, sink, listen_only=True)
-    mon = TrendMonitor(_CFG, sink)
-    pipe.observers.append(mon.on_step)
     run = ScenarioRun(sc)
     for kind, obj in run:
         if kind == "frame":
             pipe.on_frame(obj)
-    mon.finish(pipe.now)
+    pipe.finish()
     labels = dict(run.labels)
     labels.update(extra)
     return sink.records.get("/apu/trend", []), labels

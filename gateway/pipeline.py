@@ -25,7 +25,6 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import can
-import numpy as np
 
 from gateway.assembly import Assembler
 from gateway.codec.decode import FastDecoder
@@ -37,6 +36,7 @@ from gateway.estimation.model import STATE_NAMES
 from gateway.faults import FaultCatalogue
 from gateway.faults import dm1 as dm1_codec
 from gateway.recording import schemas
+from gateway.trend.monitor import TrendMonitor
 
 
 EVENTS_SCHEMA = {
@@ -149,6 +149,9 @@ class Pipeline:
         self.diagnoser.set_comm_ok(False, -math.inf)  # no ECU seen yet: COMM_FAULT until it is complete
         self._comm_next = -math.inf    # comm supervision runs every 10 ms of frame time, not per frame
         self._register_channels()
+        # trend records (/apu/trend) and in-run forecasts (/apu/forecast) ride on every step
+        self.trend = TrendMonitor(config, sink)
+        self.observers.append(self.trend.on_step)
 
     # -- setup --------------------------------------------------------------------------------
     def _register_channels(self) -> None:
@@ -449,6 +452,7 @@ class Pipeline:
                 "tx_errors": st.tx_errors}
 
     def finish(self) -> None:
-        """Final stats record (end of a replay or a run)."""
+        """End of a replay or a run: the run's trend record and a final stats record."""
         if self.now != -math.inf:
+            self.trend.finish(self.now)
             self.sink.json("/gateway/stats", self.now, self.stats_record(self.now))

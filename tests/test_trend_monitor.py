@@ -13,7 +13,6 @@ from gateway.contract import load_database
 from gateway.pipeline import Pipeline
 from gateway.recording import McapLog
 from gateway.recording.reader import iter_json
-from gateway.trend.monitor import TrendMonitor
 from gateway.trend.store import TrendStore
 from sim.scenario import Scenario, ScenarioRun
 
@@ -26,12 +25,11 @@ def vib_log(tmp_path_factory):
     sc = Scenario(duration_s=150, seed=4, fault="high_vibration", onset_s=50.0, ramp_s=90.0, magnitude=3.0)
     with McapLog(path) as log:
         pipe = Pipeline(load_database(), cfg, log, listen_only=True)
-        mon = TrendMonitor(cfg, log)
-        pipe.observers.append(mon.on_step)
+        mon = pipe.trend  # the pipeline's own trend monitor
         for kind, obj in ScenarioRun(sc):
             if kind == "frame":
                 pipe.on_frame(obj)
-        mon.finish(pipe.now)
+        pipe.finish()
     return path, mon
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -10,6 +11,26 @@ from gateway.errors import UsageError
 from gateway.pipeline import Pipeline
 from gateway.runtime.replay import replay_file
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
+
+
+def _forecast_lines(events: list[str]) -> list[tuple[float, str]]:
+    """The trend monitor's forecast lines ("t=12.3 s forecast ...") as (t, text) for the timeline."""
+    out = []
+    for line in events:
+        m = re.match(r"t=([-+0-9.eE]+) s (.*)", line)
+        if m:
+            out.append((float(m.group(1)), m.group(2)))
+    return out
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 class ReplayCommand:
@@ -32,10 +53,13 @@ examples:
         parser.add_argument("--include-tx", action="store_true",
                             help="also feed frames the recording marks as transmitted (normally skipped)")
         parser.add_argument("--json", action="store_true", help="print the timeline as JSON lines")
-        parser.add_argument("--unit", help="APU serial number (recorded in the log metadata)")
+        parser.add_argument("--unit", help="APU serial number: the replay's trend records go into the trend store")
+        parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
 
     def run(self, args) -> int:
         db, dbc_path, cfg = load_inputs(args)
+        if args.unit:
+            check_unit(args.unit)
         src = Path(args.file)
         if not src.is_file():
             raise UsageError(f"{src}: no such file")
@@ -64,8 +88,13 @@ examples:
             for h in timeline.health:
                 print(json.dumps(dict(h, t_rel=h["t"] - t0)))
         else:
-            for line in timeline.lines(t0):
+            for line in timeline.lines(t0, _forecast_lines(pipeline.trend.events())):
                 print(line)
+        if args.unit and res.frames:
+            source = log_source_key(src) if src.suffix == ".mcap" else "file-sha256:" + _sha256(src)
+            with TrendStore(args.store or DEFAULT_STORE) as store:
+                n = store.add(args.unit, pipeline.trend.records, source)
+            print(f"apugw replay: {n} trend record(s) of unit {args.unit} stored", file=sys.stderr)
         st = pipeline.stats
         rate = res.frames / res.wall_s if res.wall_s > 0 else 0.0
         print(f"apugw replay: {res.frames:,} frames in {res.wall_s:.2f} s ({rate:,.0f} frames/s), "

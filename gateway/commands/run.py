@@ -11,6 +11,7 @@ from gateway.commands.common import add_common_arguments, default_log_path, load
 from gateway.pipeline import Pipeline
 from gateway.runtime.live import StopFlag, run_live, tune_socketcan
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
 
 
 class RunCommand:
@@ -33,11 +34,15 @@ examples:
         parser.add_argument("--no-log", action="store_true", help="do not record")
         parser.add_argument("--listen-only", action="store_true", help="transmit nothing (diagnose and log only)")
         parser.add_argument("--duration", type=float, help="stop after this many seconds")
-        parser.add_argument("--unit", help="APU serial number (recorded in the log metadata)")
+        parser.add_argument("--unit", help="APU serial number: recorded in the log, and the run's trend records go "
+                                           "into the trend store (see `apugw trend`)")
+        parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
         parser.add_argument("-q", "--quiet", action="store_true", help="no timeline on stdout")
 
     def run(self, args) -> int:
         db, dbc_path, cfg = load_inputs(args)
+        if args.unit:
+            check_unit(args.unit)
         kw = bus_kwargs(args)
         log_path = None if args.no_log else (args.log or default_log_path("run"))
         # the log first: an unwritable path is found before anything touches the bus
@@ -86,6 +91,11 @@ examples:
             if log is not None:
                 log.close()
         idle()
+        if args.unit:
+            source = log_source_key(log_path) if log is not None else f"live:{kw}:{time.time_ns()}"
+            with TrendStore(args.store or DEFAULT_STORE) as store:
+                n = store.add(args.unit, pipeline.trend.records, source)
+            print(f"apugw run: {n} trend record(s) of unit {args.unit} stored", file=sys.stderr)
         st = pipeline.stats
         print(f"apugw run: {st.frames_rx} frames received, {st.frames_tx} sent, {st.error_total()} frame errors, "
               f"{st.clashes} id clashes, {res.reconnects} reconnects; health {pipeline.health_state}", file=sys.stderr)

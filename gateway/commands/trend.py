@@ -25,16 +25,12 @@ def trend_records_of_log(path: Path, config: dict) -> tuple[list[dict], bool]:
     from gateway.contract import load_database
     from gateway.pipeline import CollectingSink, Pipeline
     from gateway.recording.logfiles import read_frames
-    from gateway.trend.monitor import TrendMonitor
     sink = CollectingSink(keep_frames=False, topics={"/apu/trend"})
     pipe = Pipeline(load_database(), config, sink, listen_only=True, ts_source="recorded")
-    mon = TrendMonitor(config, sink)
-    pipe.observers.append(mon.on_step)
     problems: list = []
     for msg in read_frames(path, problems):
         pipe.on_frame(msg)
-    if pipe.now != -math.inf:
-        mon.finish(pipe.now)
+    pipe.finish()
     return sink.records.get("/apu/trend", []), True
 
 

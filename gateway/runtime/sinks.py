@@ -57,10 +57,11 @@ class TimelineSink:
         elif topic == "/apu/posterior":
             self.last_posterior = obj
 
-    def lines(self, t0: float = 0.0) -> list[str]:
-        """Human-readable timeline, times relative to t0."""
+    def lines(self, t0: float = 0.0, extra: list[tuple[float, str]] = ()) -> list[str]:
+        """Human-readable timeline, times relative to t0; `extra` adds (t, text) lines (forecasts)."""
         out = []
         items = [(h["t"], "health", h) for h in self.health] + [(e["t"], "event", e) for e in self.events]
+        items += [(t, "text", text) for t, text in extra]
         items.sort(key=lambda x: x[0])
         for t, kind, rec in items:
             rel = t - t0
@@ -71,6 +72,8 @@ class TimelineSink:
                                f"OC {ev['occurrence_count']}  (health {rec['health_state']})")
                 else:
                     out.append(f"{rel:9.2f} s  health {rec['health_state']}  (decision {rec['decision']})")
+            elif kind == "text":
+                out.append(f"{rel:9.2f} s  {rec}")
             else:
                 out.append(f"{rel:9.2f} s  {rec['kind']}: {rec['text']}")
         return out
