@@ -22,6 +22,10 @@ from gateway.errors import UsageError
 
 _DATA = Path(__file__).resolve().parent / "data"
 
+# Lists whose length is the user's to choose (every other list must have the default's length:
+# its entries are per channel, per state or per hypothesis).
+VARIABLE_LENGTH = {"model.start_curve"}
+
 
 def _merge_into(base: dict, extra: dict) -> None:
     for k, v in extra.items():
@@ -70,8 +74,10 @@ def _check_value(default, value, rng, where: str, dotted: str) -> None:
     if kind(default) != kind(value):
         raise UsageError(f"{where}: '{dotted}' = {value!r} must be a {kind(default)} like the default {default!r}")
     if isinstance(default, list) and default and isinstance(value, list):
-        if len(value) != len(default) and not all(isinstance(d, (int, float)) for d in default):
-            raise UsageError(f"{where}: '{dotted}' must have {len(default)} entries")
+        if len(value) != len(default) and dotted not in VARIABLE_LENGTH:
+            raise UsageError(f"{where}: '{dotted}' = {value!r} must have {len(default)} entries, like the default")
+        if not value and dotted in VARIABLE_LENGTH:
+            raise UsageError(f"{where}: '{dotted}' must not be empty")
     if rng is not None:
         items = value if isinstance(value, list) else [value]
         flat = []

@@ -105,11 +105,6 @@ def test_every_default_key_with_a_range_is_checked(tmp_path, capsys, no_bus):
     assert refused > 60 and no_bus == []
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "gateway/config.py _check_value: a numeric list of the wrong length is accepted (the length check is "
-    "skipped when the default's entries are numbers), so ekf.q_health = [1.0] passes the check and the "
-    "Diagnoser fails later with IndexError (a traceback, after the bus was opened); r_sigma with 2 of 5 "
-    "entries runs silently. Fix: refuse len(value) != len(default) for every list default"))
 @pytest.mark.parametrize("text,named", [("[ekf]\nq_health = [1.0]\n", "ekf.q_health"),
                                         ("[ekf]\nr_sigma = [820.0, 12.4]\n", "ekf.r_sigma"),
                                         ("[signature]\nscale = [18.0, 28.0, 0.02]\n", "signature.scale")])

@@ -211,10 +211,6 @@ def test_play_unreadable_file_is_exit_2_and_sends_nothing(tmp_path, capsys, virt
     assert got == []
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "sim/commands/play.py run(): problem() prints only file:line, so MCAP damage (which has a byte offset, "
-    "no line) is reported as 'cut.mcap: skipped: ...' without where; use str(pr) (FileProblem.__str__ "
-    "gives 'file at byte N') as replay does"))
 def test_play_names_the_byte_offset_of_mcap_damage(tmp_path, capsys, virtual_channel):
     src = _mcap(tmp_path / "run.mcap")
     cut = tmp_path / "cut.mcap"

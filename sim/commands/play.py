@@ -76,7 +76,8 @@ examples:
         def problem(pr) -> None:
             shown[0] += 1
             if shown[0] <= MAX_PROBLEMS_SHOWN and not args.quiet:
-                where = f"{pr.file}:{pr.line}" if pr.line is not None else str(pr.file)
+                where = f"{pr.file}:{pr.line}" if pr.line is not None else (
+                    f"{pr.file} at byte {pr.offset}" if getattr(pr, "offset", None) is not None else str(pr.file))
                 text = f": {pr.text!r}" if pr.text else ""
                 print(f"apugw play: {where}: skipped: {pr.reason}{text}", file=sys.stderr)
 
