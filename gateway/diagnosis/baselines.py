@@ -6,14 +6,17 @@ Each has `step(m: MeasurementVector) -> BaselineStep(t, score, decision, posteri
 
 ThresholdBaseline     fixed thresholds on raw measurements (the paper's "traditional"): each
                       channel against its nominal value for the current inputs (the healthy
-                      model's steady state), single sample, no filtering:
-                      score = max_i |y_i - s_i(u)| / sigma_i, fault when score > threshold_sigma
+                      model's steady state), no filtering, in steady running only; an exceedance
+                      must persist for threshold_persist_steps samples (as monitoring systems
+                      debounce): z_k = max_i |y_i - s_i(u)| / sigma_i,
+                      score = min(z_{k-n+1..k}), fault when score > threshold_sigma
 LiteralBayesBaseline  the paper's eq. 10 read literally, P(F_i | r_1:k) ∝ p(r_k | F_i) P(F_i | r_1:k-1),
                       multiplied out in probabilities (no transition model, no tempering), on the same
                       signatures and likelihoods as the Diagnoser; score = 1 - P(healthy)
 CusumBaseline         two-sided CUSUM per channel on the normalised innovations of a healthy-model EKF
-                      (health parameters frozen): g+ = max(0, g+ + z - k), g- = max(0, g- - z - k);
-                      score = max over channels and sides, fault when score > h
+                      (health parameters learned during the start and the first learn_s of steady
+                      running, then frozen): g+ = max(0, g+ + z - k), g- = max(0, g- - z - k);
+                      score = max over channels and sides, fault when score > h (steady running only)
 NisChi2Baseline       chi-square test on the NIS of that filter summed over a sliding window of W steps:
                       score = Wilson-Hilferty z of sum NIS ~ chi2(sum dof), fault when z > z_alpha
 """
@@ -28,7 +31,7 @@ import numpy as np
 
 from gateway.contract import HYPOTHESES, MEASURED_NAMES
 from gateway.diagnosis.diagnoser import Diagnoser, build_ekf
-from gateway.diagnosis.signature import START_MODES
+from gateway.diagnosis.signature import STEADY_MODES
 from gateway.estimation.model import HEALTH, ApuModel, ModelParams
 from gateway.records import MeasurementVector
 
@@ -51,6 +54,7 @@ class ThresholdBaseline:
     def __init__(self, config: dict):
         bc = _bconf(config)
         self.threshold = float(bc.get("threshold_sigma", 4.0))
+        self.recent: deque = deque(maxlen=int(bc.get("threshold_persist_steps", 25)))
         self.model = ApuModel(ModelParams.from_config(config["model"]))
         self.sigma = np.asarray(config["ekf"]["r_sigma"], float)
         self.u = np.asarray(config["ekf"]["u_default"], float).copy()
@@ -58,13 +62,15 @@ class ThresholdBaseline:
     def step(self, m: MeasurementVector) -> BaselineStep:
         uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
         self.u[uv] = np.asarray(m.u, float)[uv]
-        if self.u[0] in START_MODES or self.u[0] == 0.0:
+        if self.u[0] not in STEADY_MODES:
+            self.recent.clear()
             return BaselineStep(m.t, 0.0, "healthy")          # fixed limits apply in steady running
         nominal = self.model.steady_state(self.u)[:5]
         z = np.abs(np.asarray(m.y, float) - nominal) / self.sigma
         z = np.where(np.asarray(m.valid, bool) & np.isfinite(z), z, 0.0)
         i = int(np.argmax(z))
-        score = float(z[i])
+        self.recent.append((float(z[i]), i))
+        score, i = min(self.recent)
         decision = _CHANNEL_FAULT[MEASURED_NAMES[i]] if score > self.threshold else "healthy"
         return BaselineStep(m.t, score, decision)
 
@@ -74,7 +80,10 @@ _CHANNEL_FAULT = {"rotor_speed": "hung_start", "egt": "egt_overtemp", "oil_press
 
 
 class LiteralBayesBaseline:
-    """Eq. 10 with probabilities multiplied step by step (underflows to exactly 0: saturation)."""
+    """Eq. 10 with probabilities multiplied step by step (underflows to exactly 0: saturation).
+
+    step(m) runs its own Diagnoser for the signatures; step_with(m, diagnosis_step) reuses the
+    signature of the method's own step (same numbers, half the cost in an evaluation)."""
 
     name = "literal_bayes"
 
@@ -82,6 +91,12 @@ class LiteralBayesBaseline:
         self.diag = Diagnoser(config)                 # EKF + signatures shared in design, not in state
         self.beta = float(config["classifier"]["beta"])
         self.posterior = self.diag.classifier.prior.copy()
+
+    def step_with(self, m: MeasurementVector, d) -> BaselineStep:
+        post = self.update(d.signature)
+        score = float(1.0 - post[0])
+        decision = HYPOTHESES[1 + int(np.argmax(post[1:]))] if score >= self.beta else "healthy"
+        return BaselineStep(m.t, score, decision, post.copy())
 
     def update(self, s: np.ndarray) -> np.ndarray:
         """pi_k = p(s_k | F) pi_{k-1} / sum(...) in plain probabilities."""
@@ -92,26 +107,24 @@ class LiteralBayesBaseline:
         return self.posterior
 
     def step(self, m: MeasurementVector) -> BaselineStep:
-        d = self.diag.step(m)
-        post = self.update(d.signature)
-        score = float(1.0 - post[0])
-        decision = HYPOTHESES[1 + int(np.argmax(post[1:]))] if score >= self.beta else "healthy"
-        return BaselineStep(m.t, score, decision, post.copy())
+        return self.step_with(m, self.diag.step(m))
 
 
 class _HealthyModelFilter:
-    """EKF with the health parameters frozen at 0 (the healthy model): residuals keep a fault."""
+    """The method's EKF, but with the health parameters frozen once learned: they adapt during the
+    start and the first learn_s of steady running (the unit's own trim), then stay fixed, so a later
+    fault stays in the innovations instead of being absorbed. `testing` says when the statistics run."""
 
     def __init__(self, config: dict):
         self.ekf = build_ekf(config)
-        q = self.ekf.q_density.copy()
-        q[HEALTH] = 0.0
-        self.ekf.q_density = q
-        P = self.ekf.P
-        P[HEALTH, :] = 0.0
-        P[:, HEALTH] = 0.0
+        self.q_learn = self.ekf.q_density.copy()
+        self.q_frozen = self.q_learn.copy()
+        self.q_frozen[HEALTH] = 0.0
+        self.learn_s = float(_bconf(config).get("learn_s", 10.0))
         self.u = np.asarray(config["ekf"]["u_default"], float).copy()
         self.init = np.zeros(5, bool)
+        self._steady_since: float | None = None
+        self.testing = False
 
     def step(self, m: MeasurementVector):
         uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
@@ -121,7 +134,13 @@ class _HealthyModelFilter:
         new = valid & ~self.init
         self.ekf.x[:5][new] = y[new]
         self.init |= new
-        self.ekf.step(m.t, y, valid, self.u)
+        if self.u[0] in STEADY_MODES:
+            if self._steady_since is None:
+                self._steady_since = m.t
+        else:
+            self._steady_since = None
+        self.testing = self._steady_since is not None and m.t - self._steady_since >= self.learn_s
+        self.ekf.step(m.t, y, valid, self.u, self.q_frozen if self.testing else self.q_learn)
         return self.ekf
 
 
@@ -138,6 +157,10 @@ class CusumBaseline:
 
     def step(self, m: MeasurementVector) -> BaselineStep:
         ekf = self.f.step(m)
+        if not self.f.testing:
+            self.gp[:] = 0.0
+            self.gm[:] = 0.0
+            return BaselineStep(m.t, 0.0, "healthy")
         z = np.nan_to_num(ekf.normalized, nan=0.0)
         z = np.clip(z, -10.0, 10.0)
         self.gp = np.maximum(0.0, self.gp + z - self.k)
@@ -161,6 +184,9 @@ class NisChi2Baseline:
 
     def step(self, m: MeasurementVector) -> BaselineStep:
         ekf = self.f.step(m)
+        if not self.f.testing:
+            self.buf.clear()
+            return BaselineStep(m.t, 0.0, "healthy")
         self.buf.append((ekf.nis, ekf.dof))
         s = sum(b[0] for b in self.buf)
         k = sum(b[1] for b in self.buf)
