@@ -135,7 +135,9 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
         s, named = _method_score(step)
         trackers["method"].update(m.t, s, named)
         for name, bl in baselines.items():
-            s, named, fired = _baseline_score(bl.step(m))
+            # a baseline that can reuse the method's own step (same signature) does, the rest filter themselves
+            out = bl.step_with(m, step) if hasattr(bl, "step_with") else bl.step(m)
+            s, named, fired = _baseline_score(out)
             trackers[name].update(m.t, s, named, fired)
 
     pipe.observers.append(observe)
