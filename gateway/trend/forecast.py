@@ -32,7 +32,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats as _stats
 
 
 @dataclass
@@ -59,6 +58,7 @@ class TrendFit:
     def bounds(self, k, level: float) -> tuple[np.ndarray, np.ndarray]:
         """Prediction interval (lo, hi) of a new record's value at cycle(s) k."""
         k = np.asarray(k, float)
+        from scipy import stats as _stats  # imported on first use: scipy.stats costs ~1 s to import
         q = float(_stats.t.ppf(0.5 + level / 2.0, max(self.dof, 1)))
         var = self.cov[0, 0] + 2.0 * k * self.cov[0, 1] + k * k * self.cov[1, 1] + self.s2
         lin = self.coef[0] + self.coef[1] * k

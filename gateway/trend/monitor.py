@@ -38,7 +38,7 @@ import math
 from collections import deque
 
 import numpy as np
-from scipy import stats as _stats
+from statistics import NormalDist
 
 from gateway.estimation.model import HEALTH_NAMES, STATE_NAMES, ModelParams
 from gateway.trend import schemas
@@ -115,7 +115,7 @@ class TrendMonitor:
         self._next_forecast = -math.inf
         self._sample_next = -math.inf
         self._samples: deque = deque()
-        self._z = float(_stats.norm.ppf(0.5 + float(self.fc["interval_level"]) / 2.0))
+        self._z = NormalDist().inv_cdf(0.5 + float(self.fc["interval_level"]) / 2.0)
         self._w_sched_ref = self._fuel_schedule(float(tc["reference_load_kw"]), float(tc["reference_bleed_pct"]),
                                                 1.0, 1.0)
         s0_ref = self._egt_schedule_ref(self._w_sched_ref)
