@@ -94,9 +94,11 @@ class ScoreTracker:
 
 
 def _method_score(step) -> tuple[float, str]:
+    """Fault score 1 - P(healthy), the quantity the method's threshold rule tests against beta (a sensor
+    fault's probability is spread over several mixture components), and the most probable fault."""
     p = step.posterior
     k = max(FAULT_IDX, key=lambda i: p[i])
-    return float(p[k]), HYPOTHESES[k]
+    return float(1.0 - p[0]), HYPOTHESES[k]
 
 
 def _baseline_score(out) -> tuple[float, str | None, bool]:
