@@ -243,6 +243,7 @@ def soak(hours: float, processes: int = 2) -> dict:
     total_h = sum(r["hours"] for r in results)
     raised = Counter(f for r in results for f in r["raised"])
     return {"hours": total_h, "cycles": n, "raised": sum(raised.values()), "by_fault": dict(raised),
+            "seeds_with_alarm": {r["seed"]: r["raised"] for r in results if r["raised"]},
             "baseline_alarms": sum(r["baseline_alarms"] for r in results),
             "cycles_with_alarm": sum(1 for r in results if r["raised"]),
             "frame_errors": sum(sum(r["errors"].values()) for r in results)}
@@ -273,7 +274,7 @@ def run(quick: bool) -> list[Figure]:
                        "soak_threshold_false_alarms_per_hour", s["baseline_alarms"] / s["hours"],
                        f"{s['hours']:.1f} operating h in {s['cycles']} healthy 150-s cycles (random profiles, "
                        f"units, noise), default config, {wall:.0f} s wall; raised by fault: {s['by_fault'] or 'none'}; "
-                       f"{s['cycles_with_alarm']} cycles with an alarm"))
+                       f"{s['cycles_with_alarm']} cycles with an alarm (random_scenario seeds: {s['seeds_with_alarm'] or 'none'})"))
     figs.append(Figure("soak_operating_h", s["hours"], None, None, "simulated operating hours of the soak"))
     return figs
 

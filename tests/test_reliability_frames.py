@@ -729,3 +729,50 @@ def test_incomplete_ecu_traffic_from_the_start_is_comm_fault_and_never_normal():
             if m.arbitration_id == hs.frame_id]
     assert sent and set(sent) == {"COMM_FAULT"}, Counter(sent)
     assert {r["health_state"] for r in p.sink.records.get("/apu/health", [])} <= {"COMM_FAULT"}
+
+
+# ----------------------------------------------------------------------------- the simulator's traffic
+
+_SIM_CACHE: dict = {}
+
+
+def sim_cycle(seed: int) -> tuple[list[can.Message], list[dict]]:
+    """A healthy simulator cycle (start, run, shutdown; 40 s) and the engine faults a clean run raises."""
+    if seed not in _SIM_CACHE:
+        from sim.scenario import random_scenario, run_scenario
+        frames = run_scenario(random_scenario(seed, duration_s=40.0)).frames
+        p = new_pipeline(CollectingSink(keep_frames=False, topics={"/apu/health"}))
+        feed(p, frames)
+        _SIM_CACHE[seed] = (frames, engine_faults(p.sink.records.get("/apu/health", [])))
+    return _SIM_CACHE[seed]
+
+
+@pytest.mark.skipif(not __import__("test_reliability_helpers").sim_available(), reason="sim.scenario not there")
+@settings(max_examples=n(8), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.sampled_from([21, 22]), data=st.data())
+def test_bad_frames_in_a_simulated_cycle_add_no_engine_fault(seed, data):
+    """Bad frames spliced all through a realistic cycle (the simulator's start, run and shutdown):
+    kept, counted, and no engine fault that the clean cycle does not raise too."""
+    frames, clean_faults = sim_cycle(seed)
+    ecu = [i for i, f in enumerate(frames) if ecu_name(f) is not None and i > 50]
+    kinds = [k for k in MUTATIONS if k not in ("arbitrary",)]
+    picks = sorted(data.draw(st.lists(st.sampled_from(ecu[::40]), min_size=5, max_size=30, unique=True)))
+    plan = {i: data.draw(st.sampled_from(kinds)) for i in picks}
+    out, want = [], Counter()
+    for i, f in enumerate(frames):
+        if i in plan:
+            new, expect = MUTATIONS[plan[i]](f, data.draw)
+            out.extend(new)
+            want.update(expect)
+        else:
+            out.append(f)
+    p = new_pipeline()
+    feed(p, out)
+    assert [m for m, d in p.sink.frames if d == "rx"] == out
+    got = counted(p.sink.records["/gateway/stats"][-1])
+    for kind, k in want.items():
+        assert got[kind] >= k, (kind, dict(got))
+    extra = [h["event"]["fault"] for h in engine_faults(p.sink.records.get("/apu/health", []))]
+    assert set(extra) <= {h["event"]["fault"] for h in clean_faults}, f"bad frames raised {extra}"
+    assert not {r["health_state"] for r in p.sink.records.get("/apu/health", [])} & ENGINE_STATES - \
+        {r["health_state"] for r in clean_faults}
