@@ -1,0 +1,63 @@
+"""The paper's experiment, end to end: evaluate_wall_s for the default protocol (120 cycles, 2 cores).
+
+Beside it, evaluate_sim_only_s: the bench ECU producing the same cycles' frames with no gateway
+(the part of the wall time that is the simulator's), in the same run. --quick runs 12 cycles and
+scales nothing: the figure is then named evaluate_wall_s_12_cycles.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+@dataclass
+class _Figure:
+    name: str
+    value: float
+    baseline_name: str | None = None
+    baseline_value: float | None = None
+    note: str = ""
+
+
+Figure = getattr(sys.modules.get("__main__"), "Figure", _Figure)
+
+
+def _sim_only(spec_proto):
+    from sim.scenario import ScenarioRun, random_scenario
+    spec, p = spec_proto
+    sc = random_scenario(spec.seed, fault=spec.fault, duration_s=p.duration_s, mismatch=p.mismatch)
+    n = 0
+    for kind, _item in ScenarioRun(sc):
+        n += kind == "frame"
+    return n
+
+
+def run(quick: bool = False) -> list:
+    from gateway.cli import main
+    from sim.experiment import Protocol, draw_cycles
+    cycles, faulty = (12, 6) if quick else (120, 40)
+    jobs = os.cpu_count() or 1
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        rc = main(["evaluate", "--cycles", str(cycles), "--faulty", str(faulty), "--jobs", str(jobs),
+                   "--out", d, "--no-figures"])
+        wall = time.perf_counter() - t0
+    if rc != 0:
+        raise RuntimeError(f"apugw evaluate exited {rc}")
+    p = Protocol(cycles=cycles, faulty=faulty)
+    specs = draw_cycles(p)
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=jobs) as ex:
+        frames = sum(ex.map(_sim_only, [(s, p) for s in specs]))
+    sim_wall = time.perf_counter() - t0
+    name = "evaluate_wall_s" if not quick else f"evaluate_wall_s_{cycles}_cycles"
+    return [Figure(name, wall, "evaluate_sim_only_s" if not quick else f"evaluate_sim_only_s_{cycles}_cycles",
+                   sim_wall, f"{cycles} cycles, {frames:,} frames, {jobs} processes; target <= 60 s for 120")]
