@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import signal
 import socket
+import struct
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -19,7 +20,7 @@ import can
 
 from gateway.pipeline import Pipeline
 
-SO_RXQ_OVFL = 40  # linux/socket.h: ancillary data with the socket's drop counter
+SO_MEMINFO = 55   # linux/socket.h: u32[9] socket memory info; index 8 (SK_MEMINFO_DROPS) counts drops
 
 
 @dataclass
@@ -53,7 +54,11 @@ class StopFlag:
 
 
 def tune_socketcan(bus: can.BusABC, rcvbuf_bytes: int = 4 * 1024 * 1024) -> dict:
-    """Enlarge a socketcan socket's receive buffer and enable its drop counter where possible."""
+    """Enlarge a socketcan socket's receive buffer (8,000 frames/s for seconds, not the default ~35 ms).
+
+    The kernel's count of frames dropped for a full buffer is read with `kernel_drops` (SO_MEMINFO),
+    not with SO_RXQ_OVFL ancillary data: python-can's recvmsg asks for exactly one ancillary field.
+    """
     info: dict = {}
     sock = getattr(bus, "socket", None)
     if not isinstance(sock, socket.socket):
@@ -68,12 +73,22 @@ def tune_socketcan(bus: can.BusABC, rcvbuf_bytes: int = 4 * 1024 * 1024) -> dict
         info["rcvbuf"] = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
     except OSError:
         pass
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
-        info["rxq_ovfl"] = True
-    except OSError:
-        info["rxq_ovfl"] = False
+    info["drops"] = kernel_drops(bus)
     return info
+
+
+def kernel_drops(bus: can.BusABC) -> int | None:
+    """Frames the kernel dropped on this socket (receive buffer full), or None where it cannot tell."""
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return None
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, 36)
+    except OSError:
+        return None
+    if len(raw) < 36:
+        return None
+    return struct.unpack("9I", raw[:36])[8]
 
 
 def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopFlag, *,
@@ -85,6 +100,9 @@ def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopF
     bus = open_bus()
     backoff = 0.1
     last_tick = clock()
+    drops_base = 0            # drops of the sockets closed by reconnects
+    drops0 = kernel_drops(bus) or 0
+    next_drops = time.monotonic() + 0.5
     try:
         while not stop.stop:
             if duration_s is not None and time.monotonic() - wall0 >= duration_s:
@@ -94,10 +112,18 @@ def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopF
             except (can.CanError, OSError) as exc:
                 pipeline.event(clock(), "bus_error", f"receive failed: {exc}; reconnecting")
                 res.reconnects += 1
+                drops_base = pipeline.stats.dropped
                 bus = _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s)
                 if bus is None:
                     break
+                drops0 = kernel_drops(bus) or 0
                 continue
+            if time.monotonic() >= next_drops:
+                d = kernel_drops(bus)
+                if d is not None:
+                    pipeline.stats.dropped = drops_base + d - drops0
+                    res.kernel_drops = pipeline.stats.dropped
+                next_drops = time.monotonic() + 0.5
             if msg is None:
                 out = pipeline.tick(clock())
                 last_tick = clock()

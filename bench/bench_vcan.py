@@ -1,0 +1,98 @@
+"""Load on a real SocketCAN vcan0: the gateway's loss beside candump's, in the same run.
+
+    ../shared/vcan/vcan-uml.sh python bench/run.py --only vcan     (where the kernel has no vcan)
+
+`cangen` offers about 8,000 frames/s (a fully loaded 1 Mbit/s bus) of unrelated ids while
+`canplayer` plays the bench ECU's traffic; `apugw run -i socketcan -c vcan0 --listen-only` logs
+and diagnoses, `candump -L` records, both at once. load_vcan_lost = frames offered minus frames
+in the gateway's log; load_vcan_candump_lost = the same for candump's record; the gateway's
+socket drop counter (SO_MEMINFO) is in its /gateway/stats. Inside the user-mode guest every
+system call is several times slower than on a real kernel, so only the comparison means
+anything. Where there is no vcan0 the figures are NaN with a note.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+@dataclass
+class _Figure:
+    name: str
+    value: float
+    baseline_name: str | None = None
+    baseline_value: float | None = None
+    note: str = ""
+
+
+Figure = getattr(sys.modules.get("__main__"), "Figure", _Figure)
+IFACE = os.environ.get("APUGW_VCAN_IFACE", "vcan0")
+
+
+def _have_vcan() -> bool:
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.bind((IFACE,))
+        s.close()
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def run(quick: bool = False) -> list:
+    if not _have_vcan():
+        note = f"no {IFACE} here: run through ../shared/vcan/vcan-uml.sh"
+        return [Figure("load_vcan_lost", math.nan, "load_vcan_candump_lost", math.nan, note)]
+    from gateway.recording.reader import iter_frames, iter_json
+    from sim.scenario import Scenario, run_scenario
+    import can
+    duration = 5.0 if quick else 15.0
+    n_gen = int(duration * 8000)
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        ecu = run_scenario(Scenario(duration_s=duration + 2, seed=3)).frames
+        rec = d / "ecu.log"
+        with can.Logger(str(rec)) as w:
+            for m in ecu:
+                w.on_message_received(m)
+        log = d / "gw.mcap"
+        gw = subprocess.Popen([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", IFACE,
+                               "--listen-only", "--log", str(log), "-q"],
+                              stderr=subprocess.PIPE, text=True)
+        dump_path = d / "candump.log"
+        dump = subprocess.Popen(["candump", "-L", IFACE], stdout=dump_path.open("w"), stderr=subprocess.DEVNULL)
+        time.sleep(6.0)  # the gateway's imports (slow in the guest) and its socket
+        t0 = time.monotonic()
+        player = subprocess.Popen(["canplayer", "-I", str(rec), f"{IFACE}=vcan0"], stderr=subprocess.DEVNULL)
+        gen = subprocess.run(["cangen", IFACE, "-g", "0.125", "-I", "6A0", "-L", "8", "-D", "i", "-n", str(n_gen)],
+                             capture_output=True, text=True)
+        player.wait(timeout=duration + 60)
+        offered_s = time.monotonic() - t0
+        time.sleep(2.0)  # let both drain what is queued
+        dump.terminate()
+        dump.wait(5)
+        gw.send_signal(signal.SIGTERM)  # closes its log properly
+        err = gw.communicate(timeout=120)[1]
+        offered = n_gen + len(ecu)
+        logged = sum(1 for _m, dr in iter_frames(log) if dr == "rx")
+        dumped = sum(1 for line in dump_path.read_text().splitlines() if line.startswith("("))
+        stats = list(iter_json(log, "/gateway/stats"))
+        drops = stats[-1].get("dropped") if stats else None
+    rate = n_gen / offered_s if offered_s > 0 else math.nan
+    note = (f"{offered:,} offered at ~{rate:,.0f} frames/s (cangen rc {gen.returncode}); gateway logged {logged:,}, "
+            f"kernel drops on its socket {drops}; candump recorded {dumped:,}")
+    if gw.returncode not in (0, None):
+        note += f"; apugw run exit {gw.returncode}: {err[-300:]}"
+    return [Figure("load_vcan_lost", float(offered - logged), "load_vcan_candump_lost", float(offered - dumped), note)]
