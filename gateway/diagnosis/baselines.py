@@ -24,6 +24,7 @@ NisChi2Baseline       chi-square test on the NIS of that filter summed over a sl
 from __future__ import annotations
 
 import math
+import weakref
 from collections import deque
 from dataclasses import dataclass
 
@@ -58,18 +59,33 @@ class ThresholdBaseline:
         self.model = ApuModel(ModelParams.from_config(config["model"]))
         self.sigma = np.asarray(config["ekf"]["r_sigma"], float)
         self.u = np.asarray(config["ekf"]["u_default"], float).copy()
+        self._ul = self.u.tolist()
+        self._sigma = self.sigma.tolist()
+        self._nominal_key = None
+        self._nominal: list = []
 
     def step(self, m: MeasurementVector) -> BaselineStep:
-        uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
-        self.u[uv] = np.asarray(m.u, float)[uv]
-        if self.u[0] not in STEADY_MODES:
+        ul_in = np.asarray(m.u, float).tolist()
+        uv_in = np.asarray(m.u_valid).tolist()
+        ul = self._ul
+        for i in range(8):
+            if uv_in[i] and math.isfinite(ul_in[i]):
+                ul[i] = ul_in[i]
+        if ul[0] not in STEADY_MODES:
             self.recent.clear()
             return BaselineStep(m.t, 0.0, "healthy")          # fixed limits apply in steady running
-        nominal = self.model.steady_state(self.u)[:5]
-        z = np.abs(np.asarray(m.y, float) - nominal) / self.sigma
-        z = np.where(np.asarray(m.valid, bool) & np.isfinite(z), z, 0.0)
-        i = int(np.argmax(z))
-        self.recent.append((float(z[i]), i))
+        key = tuple(ul)
+        if key != self._nominal_key:                           # inputs change rarely: one schedule per change
+            self._nominal = self.model.steady_state_fast(ul)
+            self._nominal_key = key
+        best, i = 0.0, 0
+        for j, (y, ok, nom, sig) in enumerate(zip(np.asarray(m.y, float).tolist(), np.asarray(m.valid).tolist(),
+                                                  self._nominal, self._sigma)):
+            if ok:
+                z = abs(y - nom) / sig
+                if z > best:                                   # NaN compares False: skipped
+                    best, i = z, j
+        self.recent.append((best, i))
         score, i = min(self.recent)
         decision = _CHANNEL_FAULT[MEASURED_NAMES[i]] if score > self.threshold else "healthy"
         return BaselineStep(m.t, score, decision)
@@ -110,6 +126,9 @@ class LiteralBayesBaseline:
         return self.step_with(m, self.diag.step(m))
 
 
+_SHARED_FILTERS: "weakref.WeakSet[_HealthyModelFilter]" = weakref.WeakSet()
+
+
 class _HealthyModelFilter:
     """The method's EKF, but with the health parameters frozen once learned: they adapt during the
     start and the first learn_s of steady running (the unit's own trim), then stay fixed, so a later
@@ -125,8 +144,28 @@ class _HealthyModelFilter:
         self.init = np.zeros(5, bool)
         self._steady_since: float | None = None
         self.testing = False
+        self.config = config
+        self.users: set[str] = set()
+        self._last_m = None
+
+    @classmethod
+    def shared(cls, config: dict, user: str) -> "_HealthyModelFilter":
+        """The filter of `config` not yet used by a baseline named `user` and not yet stepped:
+        CusumBaseline and NisChi2Baseline built side by side (as the evaluation builds them) run
+        the same filter on the same vectors, so they share one instead of running it twice."""
+        for f in list(_SHARED_FILTERS):
+            if f.config is config and f.ekf.t is None and user not in f.users:
+                f.users.add(user)
+                return f
+        f = cls(config)
+        f.users.add(user)
+        _SHARED_FILTERS.add(f)
+        return f
 
     def step(self, m: MeasurementVector):
+        if m is self._last_m:                 # the other baseline sharing this filter already stepped it
+            return self.ekf
+        self._last_m = m
         uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
         self.u[uv] = np.asarray(m.u, float)[uv]
         y = np.asarray(m.y, float)
@@ -151,7 +190,7 @@ class CusumBaseline:
         bc = _bconf(config)
         self.k = float(bc.get("cusum_k", 0.5))
         self.h = float(bc.get("cusum_h", 8.0))
-        self.f = _HealthyModelFilter(config)
+        self.f = _HealthyModelFilter.shared(config, self.name)
         self.gp = np.zeros(5)
         self.gm = np.zeros(5)
 
@@ -179,7 +218,7 @@ class NisChi2Baseline:
         bc = _bconf(config)
         self.window = int(bc.get("nis_window", 50))
         self.z_alpha = float(bc.get("nis_z_alpha", 3.09))   # one-sided 0.999
-        self.f = _HealthyModelFilter(config)
+        self.f = _HealthyModelFilter.shared(config, self.name)
         self.buf: deque = deque(maxlen=self.window)
 
     def step(self, m: MeasurementVector) -> BaselineStep:

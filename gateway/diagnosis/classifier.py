@@ -68,10 +68,14 @@ class GaussianMixtureLikelihood:
         self.Linv = np.linalg.inv(L)                           # (C, d, d): z = Linv (s - mu)
         logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
         self.const = np.log(self.weights) - 0.5 * logdet - 0.5 * d * LOG_2PI   # (C,)
-        # hot path: z for all components in one product, z = A s - b, A = stacked Linv, b = Linv mu
+        # hot path: z for all components in one product, z = A s - b, A = stacked Linv, b = Linv mu;
+        # g = const - 1/2 |z_c|^2 per component as one product with a block-summing matrix
         self._A = self.Linv.reshape(C * d, d).copy()
         self._b = np.einsum("cij,cj->ci", self.Linv, self.means).reshape(C * d)
+        self._Bsum = np.kron(np.eye(C), np.full((d, 1), -0.5))            # (C d, C)
         self._starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._first = [int(a) for a in self._starts]                          # a hypothesis' 1st component
+        self._multi = [(h, int(a), int(a + k)) for h, (a, k) in enumerate(zip(self._starts, counts)) if k > 1]
         self._C = C
 
     def component_logpdf(self, s: np.ndarray) -> np.ndarray:
@@ -79,13 +83,24 @@ class GaussianMixtureLikelihood:
         z = np.einsum("cij,cj->ci", self.Linv, s - self.means)
         return self.const - np.log(self.weights) - 0.5 * np.einsum("ci,ci->c", z, z)
 
+    def loglik_list(self, s: np.ndarray) -> list[float]:
+        """log p(s | F_i) per hypothesis as a list: logsumexp over its components, max-shifted
+        (plain Python over the 18 component values: cheaper than numpy's reduceat calls)."""
+        z = np.dot(self._A, s)
+        z -= self._b
+        z *= z
+        g = (np.dot(z, self._Bsum) + self.const).tolist()
+        out = [g[i] for i in self._first]
+        exp = math.exp
+        for h, a, b in self._multi:
+            part = g[a:b]
+            m = max(part)
+            out[h] = m + math.log(sum([exp(v - m) for v in part]))
+        return out
+
     def loglik(self, s: np.ndarray) -> np.ndarray:
         """log p(s | F_i), (H,): per hypothesis, logsumexp over its components (max-shifted)."""
-        z = self._A @ s - self._b
-        g = self.const - 0.5 * (z * z).reshape(self._C, self.d).sum(axis=1)
-        gmax = np.maximum.reduceat(g, self._starts)
-        e = np.exp(g - gmax[self.owner])
-        return np.log(np.add.reduceat(e, self._starts)) + gmax
+        return np.array(self.loglik_list(s))
 
 
 def transition_matrix(n_hyp: int, dt: float, onset_rate: float, clear_rate: float,
@@ -128,14 +143,14 @@ class RecursiveClassifier:
 
     def reset(self) -> None:
         self.posterior = self.prior.copy()
-        self.loglik = np.zeros(len(self.prior))
+        self._ll = [0.0] * len(self.prior)
 
     def step(self, s: np.ndarray, extra_loglik: np.ndarray | None = None) -> np.ndarray:
         """One forward step with signature s (and optional extra log-likelihood terms)."""
-        ll = self.lik.loglik(s)
+        ll = self.lik.loglik_list(s)
         if extra_loglik is not None:
-            ll = ll + extra_loglik
-        return self.step_loglik(ll)
+            ll = [a + b for a, b in zip(ll, extra_loglik.tolist())]
+        return self._forward(ll)
 
     def step_loglik(self, ll: np.ndarray) -> np.ndarray:
         """Forward step from given log-likelihoods log p(s_k | F_i) (H,).
@@ -143,13 +158,26 @@ class RecursiveClassifier:
         pi_k = w ⊙ pred / sum(w ⊙ pred), w = exp(kappa (ll - max ll)), pred = max(M^T pi_{k-1}, floor):
         the log domain's shift by the largest log-likelihood, so no likelihood under- or overflows.
         """
-        self.loglik = ll
-        pred = self.MT @ self.posterior
-        np.maximum(pred, self.floor, out=pred)   # keeps every hypothesis reachable; far below any decision level
-        p = np.exp(self.kappa * (ll - ll.max())) * pred
-        p /= p.sum()
-        self.posterior = p
-        return p
+        return self._forward(np.asarray(ll, float).tolist())
+
+    def _forward(self, ll: list) -> np.ndarray:
+        """step_loglik on a list (8 hypotheses: plain Python but the one product M^T pi)."""
+        self._ll = ll
+        pred = np.dot(self.MT, self.posterior).tolist()
+        m = max(ll)
+        k, fl, exp = self.kappa, self.floor, math.exp
+        # max(pred, floor) keeps every hypothesis reachable; far below any decision level
+        p = [exp(k * (a - m)) * (b if b > fl else fl) for a, b in zip(ll, pred)]
+        tot = sum(p)
+        post = np.array(p)
+        post /= tot
+        self.posterior = post
+        return post
+
+    @property
+    def loglik(self) -> np.ndarray:
+        """log p(s_k | F_i) of the last step."""
+        return np.array(self._ll)
 
     @property
     def log_posterior(self) -> np.ndarray:

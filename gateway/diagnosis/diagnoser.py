@@ -9,6 +9,7 @@ No I/O; every number comes from the configuration (gateway/data/diagnosis.toml).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -155,6 +156,8 @@ class Diagnoser:
         self.u = np.zeros(9)                               # INPUTS + time since the start began
         self.u[:8] = np.asarray(ec["u_default"], float)
         self.u[8] = -1.0
+        self._ul = self.u.tolist()
+        self._all_initialised = False
         self._start_t: float | None = None
         self._initialised = np.zeros(5, bool)
         self._last_y: list = [None] * 5
@@ -177,24 +180,30 @@ class Diagnoser:
             self._initialised |= new
 
     def step(self, m: MeasurementVector) -> DiagnosisStep:
+        # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
         t = float(m.t)
-        y = np.asarray(m.y, float)
-        valid = np.asarray(m.valid, bool) & np.isfinite(y)
-        uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
-        self.u[:8][uv] = np.asarray(m.u, float)[uv]      # hold the last valid input
-        u = self.u
-        if u[0] in START_MODES:                         # time since the start began (start curve)
+        isfinite = math.isfinite
+        yl = np.asarray(m.y, float).tolist()
+        vl = [bool(v) and isfinite(a) for v, a in zip(np.asarray(m.valid).tolist(), yl)]
+        ul_in = np.asarray(m.u, float).tolist()
+        uv_in = np.asarray(m.u_valid).tolist()
+        ul = self._ul
+        for i in range(8):
+            if uv_in[i] and isfinite(ul_in[i]):
+                ul[i] = ul_in[i]                          # hold the last valid input
+        mode = ul[0]
+        if mode in START_MODES:                         # time since the start began (start curve)
             if self._start_t is None:
                 self._start_t = t
-            u[8] = t - self._start_t
+            ul[8] = t - self._start_t
         else:
             self._start_t = None
-            u[8] = -1.0
-        # data quality: exact repeats (stuck sensor) and long invalidity (5 channels: plain Python)
-        yl, vl = y.tolist(), valid.tolist()
+            ul[8] = -1.0
+        u = self.u = np.array(ul)
+        # data quality: exact repeats (stuck sensor) and long invalidity
         last, rep, lvt = self._last_y, self._repeat, self._last_valid_t
         stuck_l, long_invalid, use_l = [False] * 5, False, [False] * 5
-        live = u[0] in STEADY_MODES          # a sensor at a floor (fuel 0 in shutdown) repeats legitimately
+        live = mode in STEADY_MODES          # a sensor at a floor (fuel 0 in shutdown) repeats legitimately
         for i in range(5):
             if vl[i]:
                 rep[i] = rep[i] + 1 if (live and yl[i] == last[i]) else 0
@@ -206,38 +215,43 @@ class Diagnoser:
                 rep[i] = 0
                 if lvt[i] is not None and t - lvt[i] > self.invalid_timeout_s:
                     long_invalid = True
-        stuck = np.array(stuck_l)
-        any_stuck = any(stuck_l)
-        use = np.array(use_l)
-        if not self._initialised.all():
-            self._initialise_channels(y, use)
+        any_stuck = True in stuck_l
+        if not self._all_initialised:
+            self._initialise_channels(np.array(yl), np.array(use_l))
+            self._all_initialised = bool(self._initialised.all())
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         self._t_prev = t
-        q = self.q_run if u[0] in STEADY_MODES else self.q_start
-        self.ekf.step(t, y, use, u, q)
-        x = self.ekf.x
-        post_prev_healthy = float(self.classifier.posterior[0])
-        s = self.signature.step(t, max(dt, 0.0), x, u, post_prev_healthy)
-        extra = self._extra
-        extra[self._sensor_idx] = self.stuck_log_lr if any_stuck else 0.0
-        post = self.classifier.step(s, extra)
-        if self.rule == "threshold":
-            k = self.classifier.decide_threshold(self.beta)
-        elif self.rule == "map":
-            k = self.classifier.decide_map()
+        q = self.q_run if live else self.q_start
+        ekf = self.ekf
+        ekf.step(t, yl, use_l, u, q)
+        x = ekf.x
+        clf = self.classifier
+        post_prev_healthy = float(clf.posterior[0])
+        sig = self.signature.step(t, dt if dt > 0.0 else 0.0, x, u, post_prev_healthy)
+        if any_stuck:
+            extra = self._extra
+            extra[self._sensor_idx] = self.stuck_log_lr
+            post = clf.step(sig, extra)
         else:
-            k = self.classifier.decide_risk()
+            post = clf.step(sig)
+        post_l = post.tolist()
+        if self.rule == "threshold":
+            k = clf.decide_threshold(self.beta)
+        elif self.rule == "map":
+            k = clf.decide_map()
+        else:
+            k = clf.decide_risk()
         decision = HYPOTHESES[k]
         dq_ok = not (any_stuck or long_invalid)
-        events: list[FaultEvent] = self.alarms.step(t, decision, post, dq_ok)
-        kmap = int(np.argmax(post))
-        ekf = self.ekf
+        events: list[FaultEvent] = self.alarms.step(t, decision, post_l, dq_ok)
+        pmap = max(post_l)
+        kmap = post_l.index(pmap)
         return DiagnosisStep(
-            t=t, state=x.copy(), state_names=STATE_NAMES, std=ekf.std(), y_pred=ekf.y_pred.copy(),
-            innovation=ekf.innovation.copy(), normalized=ekf.normalized.copy(), nis=ekf.nis, dof=ekf.dof,
-            gated=ekf.gated.copy(), posterior=post.copy(), map_hypothesis=HYPOTHESES[kmap],
-            map_probability=float(post[kmap]), decision=decision, alarms=self.alarms.alarms,
-            health_state=self.alarms.health_state, events=events, signature=s.copy(), stuck=stuck,
+            t=t, state=x.copy(), state_names=STATE_NAMES, std=ekf.std(), y_pred=ekf.y_pred,
+            innovation=ekf.innovation, normalized=ekf.normalized, nis=ekf.nis, dof=ekf.dof,
+            gated=ekf.gated, posterior=post.copy(), map_hypothesis=HYPOTHESES[kmap],
+            map_probability=pmap, decision=decision, alarms=self.alarms.alarms,
+            health_state=self.alarms.health_state, events=events, signature=sig.copy(), stuck=np.array(stuck_l),
         )
 
 

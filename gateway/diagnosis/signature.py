@@ -64,13 +64,15 @@ class SignatureTracker:
         self.tau_ref_transient_s = tau_ref_transient_s
         self.transient_hold_s = transient_hold_s
         self.steps = np.array([setpoint_step_rpm, load_step_kw, bleed_step_pct])
+        self._steps = (float(setpoint_step_rpm), float(load_step_kw), float(bleed_step_pct))
+        self._inv_scale = 1.0 / self.scale
         self.freeze_below_healthy = freeze_below_healthy
         self.warmup_s = warmup_s
         self.settle_s = settle_s
         self._t0: float | None = None
         self.reference: np.ndarray | None = None
         self.signature = np.zeros(len(SIGNATURE_NAMES))
-        self._u_last: np.ndarray | None = None
+        self._u_last: tuple | None = None
         self._mode_last = None
         self._transient_until = -math.inf
         self._settle_until = -math.inf
@@ -80,17 +82,21 @@ class SignatureTracker:
 
     def step(self, t: float, dt: float, x: np.ndarray, u: np.ndarray, p_healthy: float) -> np.ndarray:
         theta = x[HEALTH]
-        uop = np.array([u[U_SP], u[U_LOAD], u[U_BLEED]])
         mode = u[U_MODE]
-        if self._u_last is not None and (np.any(np.abs(uop - self._u_last) > self.steps) or mode != self._mode_last):
-            if t >= self._transient_until and self.reference is not None:
-                self._carry = theta - self.reference        # the deviation built up before the step
-            self._transient_until = t + self.transient_hold_s
-            self._u_last = uop
+        sp, load, bleed = float(u[U_SP]), float(u[U_LOAD]), float(u[U_BLEED])
+        last = self._u_last
+        if last is not None:
+            d_sp, d_load, d_bleed = self._steps
+            if (abs(sp - last[0]) > d_sp or abs(load - last[1]) > d_load or abs(bleed - last[2]) > d_bleed
+                    or mode != self._mode_last):
+                if t >= self._transient_until and self.reference is not None:
+                    self._carry = theta - self.reference        # the deviation built up before the step
+                self._transient_until = t + self.transient_hold_s
+                self._u_last = (sp, load, bleed)
         if mode != self._mode_last and mode in STEADY_MODES and self._mode_last not in STEADY_MODES:
             self._settle_until = t + self.settle_s          # just out of the start: theta converging
-        if self._u_last is None:
-            self._u_last = uop
+        if last is None:
+            self._u_last = (sp, load, bleed)
         self._mode_last = mode
         steady = mode in STEADY_MODES
         self.transient = t < self._transient_until or not steady
@@ -108,9 +114,12 @@ class SignatureTracker:
             self.reference[:] = theta - self._carry
         elif p_healthy >= self.freeze_below_healthy:
             tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
-            self.reference += (theta - self.reference) * (1.0 - math.exp(-dt / tau))
+            ref = self.reference
+            ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
         self.reference[I_ACCEL] = 0.0
-        self.signature = (theta - self.reference) / self.scale
-        if self.signature[I_ACCEL] < 0.0:
-            self.signature[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
-        return self.signature
+        sig = theta - self.reference
+        sig *= self._inv_scale
+        if sig[I_ACCEL] < 0.0:
+            sig[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
+        self.signature = sig
+        return sig

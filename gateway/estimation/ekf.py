@@ -23,6 +23,8 @@ no channel left the step is a pure prediction (NIS 0, dof 0).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.linalg.lapack import dposv
 
@@ -51,92 +53,151 @@ class Ekf:
         self.F = np.eye(n)
         self.x_pred = self.x.copy()
         self.P_pred = self.P.copy()
-        self.y_pred = np.zeros(m)
-        self.innovation = np.full(m, np.nan)
-        self.normalized = np.full(m, np.nan)
-        self.gated = np.zeros(m, bool)
-        self.used = np.zeros(m, bool)
+        self._HT = np.ascontiguousarray(self.H.T)
+        self._y_pred = [0.0] * m
+        self._innov = [math.nan] * m
+        self._norm = [math.nan] * m
+        self._gated = [False] * m
+        self._used = [False] * m
+        self._sets: dict = {}
+        self._q_last = None
+        self._dt_last = None
+        self._Qdt = np.zeros((n, n))
         self.nis = 0.0
         self.dof = 0
         self._gate_run = [0] * m
         self.K = np.zeros((n, 0))
 
     # ------------------------------------------------------------------------------------------
+    # The hot path spends its time in numpy's per-call overhead (about 1 us a call on these tiny
+    # arrays), not in arithmetic: the 5-channel bookkeeping (innovation, gate, NIS) is plain Python
+    # on lists, the matrix products are np.dot, and the per-channel-set constants (H_a, R_a, the
+    # Joseph-form buffers) are built once per set of accepted channels and cached.
+
     def predict(self, u: np.ndarray, dt: float, q_density: np.ndarray | None = None) -> None:
         """x_pred = f(x, u, dt); P_pred = F P F^T + diag(q) dt."""
         F = self.F
         self.x_pred = self.model.f_and_jacobian(F, self.x, u, dt)
         q = self.q_density if q_density is None else q_density
-        P = F @ self.P @ F.T
-        P.flat[:: N_STATE + 1] += q * dt
+        if q is not self._q_last:
+            self._Qdiag = np.diag(q)
+            self._q_last, self._dt_last = q, None
+        if dt != self._dt_last:
+            self._Qdt = self._Qdiag * dt
+            self._dt_last = dt
+        P = np.dot(np.dot(F, self.P), F.T)
+        P += self._Qdt
         self.P_pred = P
 
-    def update(self, y: np.ndarray, valid: np.ndarray) -> None:
+    def _channel_set(self, used: tuple) -> tuple:
+        """Constants of one set of accepted channels: (idx or None, H_a, E, [-H_a | I_m], m,
+        D = blockdiag(P_pred, R_a) buffer, [H P | r] buffer) for the Joseph form M D M^T."""
+        c = self._sets.get(used)
+        if c is None:
+            idx = np.flatnonzero(used)
+            m = idx.size
+            Ha = self.H[idx].copy()
+            D = np.zeros((N_STATE + m, N_STATE + m))
+            D[N_STATE:, N_STATE:] = np.diag(self.r_var[idx])
+            E = np.zeros((N_STATE, N_STATE + m))     # M = E + K [-H_a | I_m] = [I - K H_a | K]
+            E[:, :N_STATE] = np.eye(N_STATE)
+            Hm = np.hstack([-Ha, np.eye(m)])
+            c = (None if m == N_MEAS else idx, Ha, E, Hm, m, D, np.empty((m, N_STATE + 1)))
+            self._sets[used] = c
+        return c
+
+    def update(self, y: np.ndarray, valid) -> None:
         """Gate, then update with the accepted channels (Joseph form). Fills innovation, NIS."""
-        H = self.H
         xp, Pp = self.x_pred, self.P_pred
-        y_pred = H @ xp
-        self.y_pred = y_pred
-        r_full = y - y_pred
-        HP = H @ Pp                                   # (m, n)
-        S_full = HP @ H.T + self.R                    # innovation covariance of all channels
-        s_diag = S_full.diagonal()
-        innovation = np.where(valid, r_full, np.nan)
-        normalized = innovation / np.sqrt(s_diag)
-        # gate per channel (Python loop over 5 channels: cheaper than vector bookkeeping)
-        gated = self.gated = np.zeros(N_MEAS, bool)
-        used = self.used = np.zeros(N_MEAS, bool)
-        run = self._gate_run
-        valid_l, norm_l = valid.tolist(), normalized.tolist()
+        HP = np.dot(self.H, Pp)                       # (m, n)
+        S_full = np.dot(HP, self._HT)
+        S_full += self.R                              # innovation covariance of all channels
+        s_diag = S_full.diagonal().tolist()
+        xl = xp.tolist()
+        yl = y.tolist() if hasattr(y, "tolist") else list(y)
+        vl = valid.tolist() if hasattr(valid, "tolist") else list(valid)
+        y_pred = [xl[0] + xl[10], xl[1], xl[2], xl[3], xl[4]]     # h(x) = [N + bN, T, P, W, V]
+        nan = math.nan
+        innov, norm, gated, used, r_used = [nan] * N_MEAS, [nan] * N_MEAS, [False] * N_MEAS, [False] * N_MEAS, []
+        run, gate, gmax = self._gate_run, self.gate_sigma, self.gate_max_consecutive
         for i in range(N_MEAS):
-            if not valid_l[i]:
+            if not vl[i]:
                 run[i] = 0
                 continue
-            if abs(norm_l[i]) > self.gate_sigma:
+            r = yl[i] - y_pred[i]
+            z = r / math.sqrt(s_diag[i])
+            innov[i], norm[i] = r, z
+            if z > gate or z < -gate:
                 run[i] += 1
-                if run[i] <= self.gate_max_consecutive:
+                if run[i] <= gmax:
                     gated[i] = True
                     continue
             run[i] = 0
             used[i] = True
-        self.innovation, self.normalized = innovation, normalized
-        m = int(np.count_nonzero(used))
+            r_used.append(r)
+        self._y_pred, self._innov, self._norm, self._gated, self._used = y_pred, innov, norm, gated, used
+        m = len(r_used)
         self.dof = m
         if m == 0:
             self.x, self.P, self.nis = xp, Pp, 0.0
             return
-        if m == N_MEAS:
-            Ha, ra, HPa, S, ra_var = H, r_full, HP, S_full, self.r_var
+        idx, Ha, E, Hm, _, D, rhs = self._channel_set(tuple(used))
+        if idx is None:
+            HPa, S = HP, S_full
         else:
-            idx = np.flatnonzero(used)
-            Ha, ra, HPa, ra_var = H[idx], r_full[idx], HP[idx], self.r_var[idx]
+            HPa = HP[idx]
             S = S_full[idx][:, idx]
         # one Cholesky solve S [K^T | w] = [H P | r]: K^T = S^-1 H P, w = S^-1 r
-        rhs = np.empty((m, N_STATE + 1))
         rhs[:, :N_STATE] = HPa
-        rhs[:, N_STATE] = ra
+        rhs[:, N_STATE] = r_used
         _, sol, info = dposv(S, rhs, lower=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
         K = sol[:, :N_STATE].T                        # P H^T S^-1
+        w = sol[:, N_STATE]
         self.K = K
-        self.x = xp + K @ ra
-        IKH = self._I - K @ Ha
-        self.P = IKH @ Pp @ IKH.T + (K * ra_var) @ K.T      # Joseph form, R diagonal
-        self.nis = float(ra @ sol[:, N_STATE])
+        self.x = xp + np.dot(w, HPa)                  # x_pred + K r  (K r = (H P)^T S^-1 r)
+        # Joseph form, P = (I - K H) P_pred (I - K H)^T + K R K^T, as M D M^T with
+        # M = [I - K H | K], D = blockdiag(P_pred, R)
+        Mj = np.dot(K, Hm)
+        Mj += E
+        D[:N_STATE, :N_STATE] = Pp
+        self.P = np.dot(np.dot(Mj, D), Mj.T)
+        self.nis = sum([a * b for a, b in zip(r_used, w.tolist())])
+
+    # by-products of the last update as arrays (built on demand: the hot path keeps lists)
+    @property
+    def y_pred(self) -> np.ndarray:
+        return np.array(self._y_pred)
+
+    @property
+    def innovation(self) -> np.ndarray:
+        return np.array(self._innov)
+
+    @property
+    def normalized(self) -> np.ndarray:
+        return np.array(self._norm)
+
+    @property
+    def gated(self) -> np.ndarray:
+        return np.array(self._gated)
+
+    @property
+    def used(self) -> np.ndarray:
+        return np.array(self._used)
 
     def step(self, t: float, y: np.ndarray, valid: np.ndarray, u: np.ndarray,
              q_density: np.ndarray | None = None) -> None:
         """One predict + update at time t (dt from the previous step's t)."""
-        if self.t is None:
-            dt = 0.0
-        else:
-            dt = t - self.t
-        dt = min(max(dt, self.dt_min), self.dt_max)
+        dt = 0.0 if self.t is None else t - self.t
+        if dt < self.dt_min:
+            dt = self.dt_min
+        elif dt > self.dt_max:
+            dt = self.dt_max
         self.t = t
         self.predict(u, dt, q_density)
         self.update(y, valid)
 
     def std(self) -> np.ndarray:
-        return np.sqrt(np.maximum(np.diag(self.P), 0.0))
+        return np.sqrt(np.maximum(self.P.diagonal(), 0.0))
 

@@ -248,33 +248,98 @@ class ApuModel:
 
     def f_and_jacobian(self, F: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """x_{k+1} = f(x, u, dt), and F = df/dx written into F, in one pass of scalar arithmetic
-        (the EKF's hot path; `f` and `jacobian_f` are the readable versions and the tests hold
-        the three to each other)."""
-        self.fill_jacobian_f(F, x, u, dt)
+        (the EKF's hot path: Python floats from one tolist() are several times cheaper than numpy
+        scalars for 11 states; `f` and `jacobian_f` are the readable versions and the tests hold
+        the three to each other). F's health block must already be the identity."""
         p = self.p
-        n, w = x[IN], x[IW]
+        xl = x.tolist()
+        ul = u.tolist()
+        n, t, pp, w, v, dT, dP, eta, dV, a = xl[:10]
+        mode, cmd, t_in = ul[U_MODE], ul[U_CMD], ul[U_TIN]
         nr = n / p.n_ref
-        if nr < p.nr_min:
-            nr = p.nr_min
-        pr = u[U_PAMB] / P_STD * T_STD / u[U_TIN]
-        out = x.copy()
-        # F's diagonal of the physical block holds e_j; s_j + (x_j - s_j) e_j
-        target, starting = self.speed_target(u)
-        sn = target * (1.0 - x[IA]) if starting else target
-        unfuelled = u[U_MODE] in UNFUELLED_MODES
-        if unfuelled:
-            st = u[U_TIN] + p.e1 * w / (nr * pr) + x[IDT]
+        if nr > p.nr_min:
+            dnr = 1.0 / p.n_ref
         else:
-            st = p.e0 + p.et * u[U_TIN] + p.e1 * w / (nr * pr) + p.eb * u[U_BLEED] + p.el * u[U_LOAD] + x[IDT]
-        sp = p.p0 + p.p1 * nr + p.p2 * nr * nr + x[IDP]
-        sw = (1.0 + x[IETA]) * (p.w0 + p.w1 * u[U_CMD])
-        sv = p.v0 + p.v2 * nr * nr + x[IDV]
-        out[IN] = self._spool_down(n, dt)[0] if unfuelled else sn + (n - sn) * F[IN, IN]
-        out[IT] = st + (x[IT] - st) * F[IT, IT]
-        out[IP] = sp + (x[IP] - sp) * F[IP, IP]
-        out[IW] = sw + (w - sw) * F[IW, IW]
-        out[IV] = sv + (x[IV] - sv) * F[IV, IV]
+            nr, dnr = p.nr_min, 0.0
+        pr = ul[U_PAMB] / P_STD * T_STD / t_in        # q = W / (Nr pr) with this pr
+        en = math.exp(-dt / p.tau_n)
+        et = math.exp(-dt / p.tau_t)
+        ep = math.exp(-dt / p.tau_p)
+        ew = math.exp(-dt / p.tau_w)
+        ev = math.exp(-dt / p.tau_v)
+        gn, gt, gp, gw, gv = 1.0 - en, 1.0 - et, 1.0 - ep, 1.0 - ew, 1.0 - ev
+        # speed target: the start curve while starting, else the set point (speed_target, inlined)
+        target, starting = ul[U_SP], False
+        curve = self.p.start_curve
+        if len(ul) > U_TSTART and (mode == 1.0 or mode == 2.0) and curve:
+            tau = ul[U_TSTART]
+            if 0.0 <= tau < len(curve) - 1:
+                i = int(tau)
+                c0 = curve[i]
+                target = c0 + (curve[i + 1] - c0) * (tau - i)
+                starting = tau >= p.deficit_from_s
+        unfuelled = mode == 0.0 or mode == 6.0
+        nrpr = nr * pr
+        fa = p.e1 / nrpr
+        base = p.w0 + p.w1 * cmd
+        out = x.copy()
+        # N
+        if unfuelled:
+            ek = math.exp(-p.spool_d * dt)
+            den = 1.0 + p.spool_c / p.spool_d * n * (1.0 - ek)
+            out[IN] = n * ek / den
+            F[IN, IN] = ek / (den * den)
+            F[IN, IA] = 0.0
+            st = t_in + fa * w + dT
+        else:
+            sn = target * (1.0 - a) if starting else target
+            out[IN] = sn + (n - sn) * en
+            F[IN, IN] = en
+            F[IN, IA] = -gn * target if starting else 0.0
+            st = p.e0 + p.et * t_in + fa * w + p.eb * ul[U_BLEED] + p.el * ul[U_LOAD] + dT
+        # T: s_T = ... + e1 W theta_in / (Nr pr) + dT
+        out[IT] = st + (t - st) * et
+        F[IT, IT] = et
+        F[IT, IW] = gt * fa
+        F[IT, IN] = -gt * fa * w * dnr / nr
+        F[IT, IDT] = gt
+        # P: s_P = p0 + p1 Nr + p2 Nr^2 + dP
+        sp = p.p0 + (p.p1 + p.p2 * nr) * nr + dP
+        out[IP] = sp + (pp - sp) * ep
+        F[IP, IP] = ep
+        F[IP, IN] = gp * (p.p1 + 2.0 * p.p2 * nr) * dnr
+        F[IP, IDP] = gp
+        # W: s_W = (1 + eta)(w0 + w1 cmd)
+        sw = (1.0 + eta) * base
+        out[IW] = sw + (w - sw) * ew
+        F[IW, IW] = ew
+        F[IW, IETA] = gw * base
+        # V: s_V = v0 + v2 Nr^2 + dV
+        sv = p.v0 + p.v2 * nr * nr + dV
+        out[IV] = sv + (v - sv) * ev
+        F[IV, IV] = ev
+        F[IV, IN] = gv * 2.0 * p.v2 * nr * dnr
+        F[IV, IDV] = gv
         return out
+
+    def steady_state_fast(self, u) -> list[float]:
+        """The five physical states of `steady_state(u)` (no health deviation) in closed form:
+        N = target, W = w0 + w1 cmd, then T, P, V from their schedules (the fixed point the
+        iteration of `steady_state` converges to; one evaluation instead of 50)."""
+        p = self.p
+        ul = u.tolist() if hasattr(u, "tolist") else list(u)
+        mode = ul[U_MODE]
+        n = ul[U_SP]
+        if len(ul) > U_TSTART and mode in START_MODES and self._curve.size:
+            n = self.speed_target(np.asarray(ul, float))[0]
+        nr = max(n / p.n_ref, p.nr_min)
+        w = p.w0 + p.w1 * ul[U_CMD]
+        pr = ul[U_PAMB] / P_STD * T_STD / ul[U_TIN]
+        if mode in UNFUELLED_MODES:
+            t_base = ul[U_TIN]
+        else:
+            t_base = p.e0 + p.et * ul[U_TIN] + p.eb * ul[U_BLEED] + p.el * ul[U_LOAD]
+        return [n, t_base + p.e1 * w / (nr * pr), p.p0 + p.p1 * nr + p.p2 * nr * nr, w, p.v0 + p.v2 * nr * nr]
 
     # -- h and H ------------------------------------------------------------------------------
     def h(self, x: np.ndarray) -> np.ndarray:
