@@ -228,3 +228,146 @@ def noise_sigmas(runs: list[list[MeasurementVector]]) -> np.ndarray:
     dy = np.vstack(d)
     med = np.nanmedian(dy, axis=0)
     return 1.4826 * np.nanmedian(np.abs(dy - med), axis=0) / math.sqrt(2.0)
+
+
+# -- the driver: recorded healthy logs -> [model] table ---------------------------------------------
+
+MODEL_KEYS = ("tau_n", "tau_t", "tau_p", "tau_w", "tau_v", "w0", "w1", "e0", "et", "e1", "eb", "el",
+              "p0", "p1", "p2", "v0", "v2", "start_curve", "spool_c", "spool_d")
+
+
+def vectors_from_log(path, config: dict | None = None, problems: list | None = None) -> list[list[MeasurementVector]]:
+    """The measurement vectors of one recorded log, as the live gateway assembles them: frames
+    (gateway.recording.logfiles.read_frames, any supported format) through gateway.pipeline.Pipeline
+    (DBC decode, E2E checks, assembly). One run per time base: a confirmed jump of the frame time
+    (logs concatenated, the ECU restarted) starts a new run."""
+    from gateway.config import load_config
+    from gateway.contract import load_database
+    from gateway.pipeline import CollectingSink, Pipeline
+    from gateway.recording.logfiles import read_frames
+
+    cfg = config if config is not None else load_config()
+    pipe = Pipeline(load_database(), cfg, CollectingSink(keep_frames=False, topics=set()),
+                    listen_only=True, ts_source="recorded")
+    max_gap = float(cfg["assembly"]["max_gap_s"])
+    runs: list[list[MeasurementVector]] = [[]]
+
+    def collect(m, _step):
+        run = runs[-1]
+        if run and (m.t < run[-1].t or m.t - run[-1].t > max_gap):
+            runs.append([])
+        runs[-1].append(m)
+
+    pipe.observers.append(collect)
+    for msg in read_frames(path, problems):
+        pipe.on_frame(msg)
+    pipe.finish()
+    return [r for r in runs if r]
+
+
+def calibrate_logs(paths, config: dict | None = None, min_steady_s: float = 20.0
+                   ) -> tuple[ModelParams, np.ndarray, list[list[MeasurementVector]]]:
+    """(model parameters, per-channel noise sigma, the runs) fitted on recorded HEALTHY logs.
+
+    Raises UsageError naming the file when a log gives no measurement vector, and when the logs
+    together hold less than min_steady_s of steady running (RUN/LOAD/COOLDOWN) or no start."""
+    from gateway.config import load_config
+    from gateway.errors import UsageError
+
+    cfg = config if config is not None else load_config()
+    runs: list[list[MeasurementVector]] = []
+    for p in paths:
+        got = vectors_from_log(p, cfg)
+        if not got:
+            raise UsageError(f"{p}: no measurement vector could be assembled (no APU ECU frames of "
+                             f"dbc/apu.dbc in it?); give recorded healthy cycles of the APU")
+        runs.extend(got)
+    steady = sum(float(np.sum(np.isin([m.u[U_MODE] for m in r], STEADY_MODES))) for r in runs)
+    step_s = float(cfg["assembly"]["step_s"])
+    if steady * step_s < min_steady_s:
+        raise UsageError(f"{', '.join(map(str, paths))}: only {steady * step_s:.1f} s of steady running "
+                         f"(RUN/LOAD/COOLDOWN); calibration needs at least {min_steady_s:.0f} s of healthy cycles")
+    if not any(np.isin([m.u[U_MODE] for m in r], (1.0, 2.0)).any() for r in runs):
+        raise UsageError(f"{', '.join(map(str, paths))}: no start (mode START/ACCEL) in the logs; the start "
+                         f"curve needs at least one recorded start")
+    base = ModelParams.from_config(cfg["model"])
+    return calibrate(runs, base), noise_sigmas(runs), runs
+
+
+def _clip_to_ranges(values: dict, model_cfg: dict) -> tuple[dict, list[str]]:
+    out, notes = {}, []
+    for k, v in values.items():
+        rng = model_cfg.get(f"{k}_range")
+        if rng is not None:
+            lo, hi = rng
+            if isinstance(v, tuple):
+                v2 = tuple(min(max(a, lo), hi) for a in v)
+            else:
+                v2 = min(max(v, lo), hi)
+            if v2 != v:
+                notes.append(f"{k} clipped to its range [{lo}, {hi}]")
+            v = v2
+        out[k] = v
+    return out, notes
+
+
+def model_toml(params: ModelParams, sigma: np.ndarray, sources, model_cfg: dict) -> str:
+    """The [model] table (a config file for --config / load_config), with where it came from."""
+    values, notes = _clip_to_ranges({k: getattr(params, k) for k in MODEL_KEYS}, model_cfg)
+    lines = ["# apu-gateway model calibrated by `python -m gateway.estimation.calibrate` from healthy logs:"]
+    lines += [f"#   {s}" for s in sources]
+    lines.append("# Measured noise sigma per channel (rotor_speed rpm, egt K, oil_pressure kPa, fuel_flow kg/h,")
+    lines.append("# vibration mm/s), for comparison with [ekf] r_sigma: "
+                 + ", ".join(f"{s:.4g}" for s in np.asarray(sigma, float)))
+    lines += [f"# note: {n}" for n in notes]
+    lines.append("[model]")
+    for k, v in values.items():
+        if isinstance(v, tuple):
+            lines.append(f"{k} = [{', '.join(repr(float(a)) for a in v)}]")
+        else:
+            lines.append(f"{k} = {float(v)!r}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m gateway.estimation.calibrate LOG... [-o model.toml] [--config FILE]"""
+    import argparse
+    import sys
+
+    from gateway.config import load_config
+    from gateway.errors import UsageError
+
+    ap = argparse.ArgumentParser(
+        prog="python -m gateway.estimation.calibrate",
+        description="Fit the gateway's APU model ([model] coefficients, start curve, time constants) from "
+                    "recorded HEALTHY cycles (.mcap .log .asc .blf .trc .csv), decoded through the gateway's "
+                    "own pipeline. Writes a TOML file to pass as --config (or prints it).")
+    ap.add_argument("logs", nargs="+", help="recorded healthy logs of the APU (each with at least one start)")
+    ap.add_argument("-o", "--output", help="write the [model] table here (default: print it)")
+    ap.add_argument("--config", help="configuration TOML to start from (assembly step, model n_ref ...)")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.config)
+        params, sigma, runs = calibrate_logs(args.logs, cfg)
+        text = model_toml(params, sigma, [str(p) for p in args.logs], cfg["model"])
+        load_config(None, {"model": _parse_model(text)})       # the output must load as a config
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.output:
+        with open(args.output, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        print(f"{args.output}: [model] from {len(runs)} runs, {sum(len(r) for r in runs)} measurement vectors",
+              file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def _parse_model(text: str) -> dict:
+    import tomllib
+    return tomllib.loads(text)["model"]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
