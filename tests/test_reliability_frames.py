@@ -37,7 +37,7 @@ from test_reliability_helpers import (DB, GW_IDS, MSG, engine_faults, feed, fram
 
 ENGINE_STATES = {"CAUTION", "WARNING"}
 # APUGW_RELIABILITY_SCALE=10 runs ten times as many hypothesis examples (a longer hunt; default keeps the
-# file at about 25 s on 2 cores)
+# file at about 45 s on 2 cores)
 SCALE = float(os.environ.get("APUGW_RELIABILITY_SCALE", "1"))
 
 
@@ -317,7 +317,7 @@ def assert_no_engine_fault(health: list[dict]) -> None:
 
 # ----------------------------------------------------------------------------- property tests
 
-@settings(max_examples=n(800), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=n(1200), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(case=spliced())
 def test_spliced_bad_frames_are_kept_counted_and_never_an_engine_fault(case):
     frames, want, kinds = case
@@ -333,7 +333,7 @@ def test_spliced_bad_frames_are_kept_counted_and_never_an_engine_fault(case):
     assert_no_engine_fault(sink.records.get("/apu/health", []))
 
 
-@settings(max_examples=n(300), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=n(500), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(frames=st.lists(st.builds(
     lambda fid, ext, data, fd, rtr, err, dt: can.Message(
         timestamp=1000.0 + dt, arbitration_id=fid & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
