@@ -158,7 +158,10 @@ def bench_latency(samples: int = 300):
 
     The live loop runs with a long tick so that every GW_HealthStatus is sent from inside the
     on_frame of the frame just received (periodic ones fall due at frame time); the latency of a
-    GW_HealthStatus is its arrival on the ECU's side minus the send time of the last ECU frame.
+    GW_HealthStatus is its send time (the virtual bus's timestamp) minus the send time of the last
+    ECU frame. Both ends share one process, so the figure includes the gateway thread's wait for
+    the GIL after the ECU's send (up to the 5 ms switch interval), as two processes would include
+    the OS scheduler's.
     """
     import can
     import numpy as np
@@ -190,8 +193,10 @@ def bench_latency(samples: int = 300):
                 break
             r = ecu.recv(0.0002)
             if r is not None and r.arbitration_id == hs_id and last_sent is not None:
-                lat.append(time.perf_counter() - last_sent)
-        last_sent = time.perf_counter()
+                # the virtual bus stamps a frame with time.time() when it is sent: the gateway's send
+                # time, free of this thread's own wait for the GIL to read it
+                lat.append(r.timestamp - last_sent)
+        last_sent = time.time()
         ecu.send(f)
         if len(lat) >= samples:
             break
