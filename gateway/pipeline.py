@@ -148,6 +148,7 @@ class Pipeline:
         self.log = None                # the shell's McapLog, if any: its health shows in stats and heartbeat
         self.diagnoser.set_comm_ok(False, -math.inf)  # no ECU seen yet: COMM_FAULT until it is complete
         self._comm_next = -math.inf    # comm supervision runs every 10 ms of frame time, not per frame
+        self._wake = -math.inf         # earliest time any periodic work falls due
         self._register_channels()
         # trend records (/apu/trend) and in-run forecasts (/apu/forecast) ride on every step
         self.trend = TrendMonitor(config, sink)
@@ -252,6 +253,7 @@ class Pipeline:
         self.last_good.clear()
         self.next_due = {k: None for k in self.periods}
         self._comm_next = -math.inf
+        self._wake = -math.inf
         self._stats_prev_t = None
 
     def tick(self, now: float) -> list[can.Message]:
@@ -395,6 +397,8 @@ class Pipeline:
 
     def _schedule(self, t: float) -> list[can.Message]:
         """Periodic work due at frame time t."""
+        if t < self._wake:  # nothing falls due before the earliest deadline: the common case, per frame
+            return []
         if t == -math.inf:
             return []
         if t >= self._comm_next:
@@ -428,6 +432,8 @@ class Pipeline:
             out.extend(self._send_dm1(t))
         if self._due("stats", t):
             self._log_stats(t)
+        due = self.next_due.values()
+        self._wake = -math.inf if None in due else min(self._comm_next, *due)
         return out
 
     def _log_stats(self, t: float) -> None:
