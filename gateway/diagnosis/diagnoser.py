@@ -141,7 +141,8 @@ class Diagnoser:
             np.asarray(sc["scale"], float), float(sc["tau_ref_s"]), float(sc["tau_ref_transient_s"]),
             float(sc["transient_hold_s"]), float(sc["setpoint_step_rpm"]), float(sc["load_step_kw"]),
             float(sc["bleed_step_pct"]), float(sc["freeze_below_healthy"]), float(sc["warmup_s"]),
-            float(sc["settle_s"]), bool(sc["carry_over"]))
+            float(sc["settle_s"]), bool(sc["carry_over"]), float(sc.get("op_predict_max", 0.0)),
+            float(sc.get("op_learn_p_healthy", 0.9)))
         self.catalogue = FaultCatalogue.default()
         self.alarms = AlarmLatch(float(ac["raise_s"]), float(ac["clear_s"]), float(ac["clear_probability"]),
                                  float(ac["advisory_probability"]), self.catalogue)

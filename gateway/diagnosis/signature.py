@@ -58,7 +58,8 @@ class SignatureTracker:
     def __init__(self, scale: np.ndarray, tau_ref_s: float, tau_ref_transient_s: float,
                  transient_hold_s: float, setpoint_step_rpm: float, load_step_kw: float,
                  bleed_step_pct: float, freeze_below_healthy: float, warmup_s: float = 5.0,
-                 settle_s: float = 5.0, carry_over: bool = True):
+                 settle_s: float = 5.0, carry_over: bool = True, op_predict_max: float = 0.0,
+                 op_learn_p_healthy: float = 0.9):
         self.scale = np.asarray(scale, float)
         self.tau_ref_s = tau_ref_s
         self.tau_ref_transient_s = tau_ref_transient_s
@@ -79,6 +80,16 @@ class SignatureTracker:
         self._carry = np.zeros(len(SIGNATURE_NAMES))
         self.carry_over = carry_over
         self.transient = True
+        # operating-point model of the healthy health parameters: theta ~ C phi, phi = [1, L/100, B/100],
+        # accumulated (sum phi phi^T, sum phi theta^T) over steady, healthy samples outside the holds
+        self.op_predict_max = float(op_predict_max)
+        self.op_learn_p_healthy = float(op_learn_p_healthy)
+        self._A = np.zeros((3, 3))
+        self._Bm = np.zeros((3, len(SIGNATURE_NAMES)))
+        self._n = 0
+        self._k = 0
+        self._pre: tuple | None = None       # (phi, reference) just before the last step
+        self._in_hold = False
 
     def step(self, t: float, dt: float, x: np.ndarray, u: np.ndarray, p_healthy: float) -> np.ndarray:
         theta = x[HEALTH]
@@ -91,6 +102,8 @@ class SignatureTracker:
                     or mode != self._mode_last):
                 if t >= self._transient_until and self.reference is not None:
                     self._carry = theta - self.reference        # the deviation built up before the step
+                    if last is not None:
+                        self._pre = (np.array([1.0, last[1] / 100.0, last[2] / 100.0]), self.reference.copy())
                 self._transient_until = t + self.transient_hold_s
                 self._u_last = (sp, load, bleed)
         if mode != self._mode_last and mode in STEADY_MODES and self._mode_last not in STEADY_MODES:
@@ -113,9 +126,20 @@ class SignatureTracker:
             # less the deviation accumulated before the step (a fault's progress survives it)
             self.reference[:] = theta - self._carry
         elif p_healthy >= self.freeze_below_healthy:
+            if self._in_hold and not self.transient and self.op_predict_max > 0.0:
+                self._predicted_shift(load, bleed)       # hold over: the reference the operating point implies
             tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
             ref = self.reference
             ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
+        if steady and not self.transient and self.op_predict_max > 0.0 and p_healthy >= self.op_learn_p_healthy \
+                and t - self._t0 >= self.warmup_s and t >= self._settle_until:
+            self._k += 1
+            if self._k % 5 == 0:                           # every 5th sample: they are correlated anyway
+                phi = np.array([1.0, load / 100.0, bleed / 100.0])
+                self._A += np.outer(phi, phi)
+                self._Bm += np.outer(phi, theta)
+                self._n += 1
+        self._in_hold = steady and self.transient
         self.reference[I_ACCEL] = 0.0
         sig = theta - self.reference
         sig *= self._inv_scale
@@ -123,3 +147,24 @@ class SignatureTracker:
             sig[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
         self.signature = sig
         return sig
+
+    def _predicted_shift(self, load: float, bleed: float) -> None:
+        """reference = reference before the step + C (phi_now - phi_before), when the healthy samples seen
+        so far span the step's direction: d^T Cov(phi)^-1 d <= op_predict_max (d = the change of [L, B]/100);
+        otherwise the reference keeps what it followed during the hold (the change is absorbed)."""
+        if self._pre is None or self._n < 20:
+            return
+        phi_pre, ref_pre = self._pre
+        phi = np.array([1.0, load / 100.0, bleed / 100.0])
+        n = self._n
+        mean = self._A[0] / n
+        cov = self._A[1:, 1:] / n - np.outer(mean[1:], mean[1:])
+        d = phi[1:] - phi_pre[1:]
+        try:
+            v = float(d @ np.linalg.solve(cov + 1e-6 * np.eye(2), d))
+            C = np.linalg.solve(self._A + 1e-6 * np.eye(3), self._Bm)      # (3, n_theta)
+        except np.linalg.LinAlgError:
+            return
+        if v <= self.op_predict_max:
+            shifted = ref_pre + (phi - phi_pre) @ C
+            self.reference[:] = shifted
