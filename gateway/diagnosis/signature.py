@@ -33,6 +33,14 @@ What is done instead:
    filter converges from its first sample there). accel_deficit has reference 0 (it is only estimated during the start, where a hung
    start is the fault itself).
 
+   Operating-point model (op_predict_max > 0): following the health estimates through a hold
+   absorbs whatever a fault's ramp added during it. So over steady, healthy samples outside the
+   holds the health estimates are also fitted as theta ~ C phi, phi = [1, L/100, B/100] (least
+   squares, sums of phi phi^T and phi theta^T); when a hold ends and the samples seen span the
+   step (d^T Cov(phi)^-1 d <= op_predict_max, d the change of [L, B]/100), the reference becomes
+   theta_ref(before the step) + C (phi_now - phi_before): the mismatch's move is predicted, the
+   fault's progress during the hold shows. A step outside what was seen keeps the followed value.
+
 3. Data quality is a separate observation: a channel whose raw value repeats exactly for
    stuck_samples steps (the noise of a live sensor makes that improbable) is flagged
    stuck and left out of the update, and gives sensor_fault an extra likelihood.
