@@ -19,6 +19,11 @@ CusumBaseline         two-sided CUSUM per channel on the normalised innovations 
                       score = max over channels and sides, fault when score > h (steady running only)
 NisChi2Baseline       chi-square test on the NIS of that filter summed over a sliding window of W steps:
                       score = Wilson-Hilferty z of sum NIS ~ chi2(sum dof), fault when z > z_alpha
+
+A CusumBaseline and a NisChi2Baseline built one after the other on the same config dict (as the
+evaluation builds them) share one healthy-model filter (_HealthyModelFilter.shared): it steps once
+per measurement vector (`m is` the last one: the second caller reuses it), half the cost. A baseline
+built when no unstepped filter of that config is free for it gets its own.
 """
 
 from __future__ import annotations
