@@ -79,6 +79,7 @@ class Ekf:
         F = self.F
         self.x_pred = self.model.f_and_jacobian(F, self.x, u, dt)
         q = self.q_density if q_density is None else q_density
+        # diag(q) cached per q array (by identity: replace q_density rather than editing it in place)
         if q is not self._q_last:
             self._Qdiag = np.diag(q)
             self._q_last, self._dt_last = q, None
