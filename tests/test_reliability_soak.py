@@ -30,11 +30,16 @@ def test_a_healthy_cycle_raises_no_fault(seed):
     assert p.stats.error_total() == 0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "diagnosis (gateway/diagnosis/*, gateway/data/diagnosis.toml): the healthy 150-s cycle "
-    "random_scenario(1196) raises fuel_flow_anomaly with the default configuration; the 10-h soak "
-    "(bench_reliability) found 10 raised faults in 5 of 240 healthy cycles, seeds 1035, 1104 "
-    "(egt_overtemp, unknown, sensor_fault, oil_pressure_drop), 1196, 1214, 1237 (fuel_flow_anomaly)"))
 def test_the_soak_cycle_that_raised_fuel_flow_anomaly_raises_nothing():
-    faults, _ = _cycle(1196)
+    faults, _ = _cycle(1196)   # fixed by the operating-point reference (353ead2)
+    assert faults == []
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "diagnosis (gateway/diagnosis/*, gateway/data/diagnosis.toml): healthy 150-s cycles of the 10-h soak "
+    "that still raise faults with the default configuration: 1035, 1104 (egt_overtemp, unknown, sensor_fault, "
+    "oil_pressure_drop), 1214, 1237 (fuel_flow_anomaly)"))
+@pytest.mark.parametrize("seed", [1035, 1104, 1214, 1237])
+def test_the_other_soak_cycles_that_raised_a_fault_raise_nothing(seed):
+    faults, _ = _cycle(seed)
     assert faults == []

@@ -20,7 +20,7 @@ from gateway.faults import FaultCatalogue
 
 pytestmark = pytest.mark.vcan
 
-FAULT, ONSET, MAGNITUDE, DURATION = "oil_pressure_drop", 36.0, 85.0, 48.0
+FAULT, ONSET, MAGNITUDE, DURATION = "oil_pressure_drop", 40.0, 85.0, 56.0  # raised ~2.4 s after onset
 
 
 def test_canplayer_scenario_gateway_raises_the_fault_and_candump_sees_it(tmp_dir, dbc_path, vcan_channel,
