@@ -7,6 +7,7 @@ scales nothing: the figure is then named evaluate_wall_s_12_cycles.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import tempfile
@@ -47,8 +48,9 @@ def run(quick: bool = False) -> list:
     jobs = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
-        rc = main(["evaluate", "--cycles", str(cycles), "--faulty", str(faulty), "--jobs", str(jobs),
-                   "--out", d, "--no-figures"])
+        with open(os.devnull, "w") as null, contextlib.redirect_stdout(null), contextlib.redirect_stderr(null):
+            rc = main(["evaluate", "--cycles", str(cycles), "--faulty", str(faulty), "--jobs", str(jobs),
+                       "--out", d, "--no-figures"])
         wall = time.perf_counter() - t0
     if rc != 0:
         raise RuntimeError(f"apugw evaluate exited {rc}")
