@@ -13,22 +13,12 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-@dataclass
-class _Figure:
-    name: str
-    value: float
-    baseline_name: str | None = None
-    baseline_value: float | None = None
-    note: str = ""
-
-
-Figure = getattr(sys.modules.get("__main__"), "Figure", _Figure)
+from bench.figure import Figure  # noqa: E402 (after the path is set)
 
 
 def _sim_only(spec_proto):

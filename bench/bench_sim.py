@@ -9,22 +9,12 @@ sim_cycle_cpu_s: CPU seconds of run_scenario (frames in memory) per 150 s cycle.
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-@dataclass
-class _Figure:
-    name: str
-    value: float
-    baseline_name: str | None = None
-    baseline_value: float | None = None
-    note: str = ""
-
-
-Figure = getattr(sys.modules.get("__main__"), "Figure", _Figure)
+from bench.figure import Figure  # noqa: E402 (after the path is set)
 
 
 def _plant_only(duration: float) -> float:

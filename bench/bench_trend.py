@@ -20,23 +20,13 @@ from __future__ import annotations
 import math
 import os
 import sys
-from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-@dataclass
-class _Figure:
-    name: str
-    value: float
-    baseline_name: str | None = None
-    baseline_value: float | None = None
-    note: str = ""
-
-
-Figure = getattr(sys.modules.get("__main__"), "Figure", _Figure)
+from bench.figure import Figure  # noqa: E402 (after the path is set)
 
 _CFG = None
 _DB = None

@@ -21,23 +21,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 
-@dataclass
-class _Figure:
-    name: str
-    value: float
-    baseline_name: str | None = None
-    baseline_value: float | None = None
-    note: str = ""
-
-
-Figure = getattr(sys.modules.get("__main__"), "Figure", _Figure)
+from bench.figure import Figure  # noqa: E402 (after the path is set)
 IFACE = os.environ.get("APUGW_VCAN_IFACE", "vcan0")
 
 

@@ -16,20 +16,13 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 
-@dataclass
-class Figure:
-    name: str
-    value: float
-    baseline_name: str | None = None
-    baseline_value: float | None = None
-    note: str = ""
+from bench.figure import Figure  # noqa: E402,F401 (modules may still look it up on __main__)
 
 
 def _modules(only: list[str] | None):
