@@ -17,7 +17,7 @@ AUC is the trapezoidal integral of TPR over FPR.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

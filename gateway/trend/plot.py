@@ -3,7 +3,6 @@ prediction band and the forecast crossing (matplotlib Agg, as gateway.report.fig
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import matplotlib

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from gateway.commands.common import add_common_arguments, load_inputs
 from gateway.config import strip_ranges
-from gateway.contract import FAULTS, HYPOTHESES
+from gateway.contract import FAULTS
 from gateway.errors import UsageError
 from gateway.evaluation.metrics import CycleOutcome, summarise
 
@@ -230,7 +230,6 @@ def _pct(x):
 
 def render_markdown(r: dict) -> str:
     p = r["protocol"]
-    c = r["confusion"]
     L = []
     L.append("# apu-gateway evaluation\n")
     L.append(f"Protocol: {p['cycles']} cycles ({p['faulty']} faulty, {p['cycles'] - p['faulty']} healthy) of "

@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 
 from gateway.bus import add_bus_arguments, bus_kwargs, open_bus
-from gateway.errors import UsageError
 from sim.player import (SUFFIXES, FrameSelection, PlaybackSchedule, parse_can_id, parse_channel_map, play)
 
 MAX_PROBLEMS_SHOWN = 20
