@@ -160,6 +160,7 @@ class _FastChunkBuilder(ChunkBuilder):
     def add_raw(self, channel_id: int, log_time: int, data: bytes) -> int:
         """Append one Message record; returns the chunk's size in bytes."""
         buf = self._buf
+        # _index inlined: this runs once per frame and per JSON record, and the call costs more than the work
         if self.num_messages == 0:
             self.message_start_time = self.message_end_time = log_time
         elif log_time < self.message_start_time:
