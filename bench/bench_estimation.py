@@ -12,25 +12,13 @@ from __future__ import annotations
 
 import statistics
 import sys
+from pathlib import Path as _Path
+
+sys.path.insert(0, str(_Path(__file__).resolve().parent.parent))
+from bench.figure import Figure  # noqa: E402
 import time
-from dataclasses import dataclass
 
 import numpy as np
-
-
-def _figure_cls():
-    main = sys.modules.get("__main__")
-    if main is not None and hasattr(main, "Figure"):
-        return main.Figure
-
-    @dataclass
-    class Figure:
-        name: str
-        value: float
-        baseline_name: str | None = None
-        baseline_value: float | None = None
-        note: str = ""
-    return Figure
 
 
 def _rows(model, n, rng):
@@ -66,7 +54,6 @@ def run(quick: bool = False):
     from gateway.estimation.model import N_STATE
     from gateway.records import MeasurementVector
 
-    Figure = _figure_cls()
     cfg = load_config()
     n = 300 if quick else 2000
     repeats = 3 if quick else 7

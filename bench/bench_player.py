@@ -12,7 +12,6 @@ from __future__ import annotations
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import can
@@ -21,17 +20,8 @@ from gateway.codec.e2e import protect
 from gateway.contract import ECU_MESSAGES, e2e_data_id, load_database
 from sim.player import FrameSelection, LatenessStats, PlaybackSchedule, play
 
-_main = sys.modules.get("__main__")
-if _main is not None and hasattr(_main, "Figure"):
-    Figure = _main.Figure
-else:
-    @dataclass
-    class Figure:  # same fields as bench/run.py's
-        name: str
-        value: float
-        baseline_name: str | None = None
-        baseline_value: float | None = None
-        note: str = ""
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench.figure import Figure  # noqa: E402
 
 
 def ecu_like_recording(path: Path, duration_s: float) -> int:

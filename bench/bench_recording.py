@@ -6,29 +6,14 @@ from __future__ import annotations
 import json
 import os
 import sys
+from pathlib import Path as _Path
+
+sys.path.insert(0, str(_Path(__file__).resolve().parent.parent))
+from bench.figure import Figure  # noqa: E402
 import tempfile
 import time
-from dataclasses import dataclass
 
 import can
-
-
-def _figure_cls():
-    main = sys.modules.get("__main__")
-    if main is not None and hasattr(main, "Figure"):
-        return main.Figure
-    try:
-        from bench.run import Figure  # type: ignore
-        return Figure
-    except Exception:  # noqa: BLE001
-        @dataclass
-        class Figure:  # same fields as bench/run.py's
-            name: str
-            value: float
-            baseline_name: str | None = None
-            baseline_value: float | None = None
-            note: str = ""
-        return Figure
 
 
 def _frames(n: int) -> list[can.Message]:
@@ -52,7 +37,6 @@ def run(quick: bool) -> list:
     from gateway.recording.reader import iter_frames
     from gateway.recording.logfiles import read_frames
 
-    Figure = _figure_cls()
     n = 20_000 if quick else 100_000
     repeats = 2 if quick else 3
     msgs = _frames(n)

@@ -31,7 +31,6 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -41,17 +40,8 @@ for _p in (str(HERE), str(HERE.parent)):
 
 import can  # noqa: E402
 
-_main = sys.modules.get("__main__")
-if _main is not None and hasattr(_main, "Figure"):
-    Figure = _main.Figure
-else:
-    @dataclass
-    class Figure:  # same fields as bench/run.py's
-        name: str
-        value: float
-        baseline_name: str | None = None
-        baseline_value: float | None = None
-        note: str = ""
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench.figure import Figure  # noqa: E402
 
 OFFERED_FPS = 8000.0
 CYCLE_S = 150.0
@@ -152,12 +142,10 @@ def load_gateway(duration_s: float, workdir: Path) -> dict:
     log.close()
     rx = Counter()
     n_rx = 0
-    last_t = None
     for m, d in iter_frames(path):
         if d == "rx":
             rx[(m.arbitration_id, m.is_extended_id, bytes(m.data))] += 1
             n_rx += 1
-            last_t = m.timestamp
     offered = Counter((i, e, d) for _, i, e, d in items[: sender.sent])
     health = list(iter_json(path, "/apu/health"))
     raised = [h for h in health if h.get("event") and h["event"]["kind"] == "raised"]

@@ -134,12 +134,10 @@ class Pipeline:
         self.stats = Stats()
         self.last_good: dict[str, float] = {}
         self.comm_ok = False          # no ECU seen yet
-        self.started_t: float | None = None
         self.now = -math.inf
         self.last_step = None          # latest DiagnosisStep
         self.health_state = "COMM_FAULT"
         self.dm1_codes: tuple = ()
-        self.log_state = "OK"
         self._stats_prev_t = None
         self._stats_prev_counts: Counter = Counter()
         # callables (vector, step) run after each diagnosis step: the evaluation's baselines see
@@ -165,6 +163,13 @@ class Pipeline:
         s.add_channel("/gateway/stats", schemas.stats())
         s.add_channel("/gateway/events", EVENTS_SCHEMA)
 
+    @property
+    def log_state(self) -> str:
+        """GW_Heartbeat.LogState, derived from the shell's log: OFF (none), ERROR (failed), OK."""
+        if self.log is None:
+            return "OFF"
+        return "ERROR" if getattr(self.log, "failed", False) else "OK"
+
     # -- the shell calls these ----------------------------------------------------------------
     def on_frame(self, msg: can.Message) -> list[can.Message]:
         """One received frame. Returns the frames to transmit (empty when listen-only)."""
@@ -177,8 +182,6 @@ class Pipeline:
             st.errors["timestamp_invalid"] += 1
             time_ok = False
             t = self.now
-        elif self.started_t is None:
-            self.started_t = t
         if time_ok and self.now != -math.inf and abs(t - self.now) > self.max_gap_s:
             # A jump of the time base. One frame stamped far off (a corrupted timestamp) must not move
             # the clock for good (its checks still run, its values are not used); a new time base
@@ -260,8 +263,6 @@ class Pipeline:
         """Time passes with no frame (live): notices a silent ECU and keeps the periodic frames going."""
         if now > self.now:
             self.now = now
-        if self.started_t is None:
-            self.started_t = now
         return self._schedule(self.now)
 
     # -- stages ---------------------------------------------------------------------------------
@@ -421,10 +422,6 @@ class Pipeline:
             est = {n: float(step.state[i]) for i, n in enumerate(step.state_names)}
             out.extend(self._emit(self.encoder.estimates(t, est)))
         if self._due("heartbeat", t):
-            if self.log is None:
-                self.log_state = "OFF"
-            elif getattr(self.log, "failed", False):
-                self.log_state = "ERROR"
             state = "NO_ECU" if not self.comm_ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
             out.extend(self._emit([self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx,
                                                           self.stats.error_total(), self.stats.clashes)]))
@@ -451,7 +448,6 @@ class Pipeline:
         st = self.stats
         if self.log is not None:
             st.log_errors = int(getattr(self.log, "log_errors", 0))
-            self.log_state = "ERROR" if getattr(self.log, "failed", False) else "OK"
         return {"t": t, "frames_rx": st.frames_rx, "frames_tx": st.frames_tx, "rates_fps": rates or {},
                 "errors": dict(st.errors), "unknown_ids": st.unknown_ids, "clashes": st.clashes,
                 "dropped": st.dropped, "log_errors": st.log_errors, "vectors": st.vectors, "decoded": st.decoded,

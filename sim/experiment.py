@@ -144,7 +144,6 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
 
     pipe.observers.append(observe)
     truth = []
-    labels = {}
     frames = 0
     bus_pair = None
     if p.via_bus:

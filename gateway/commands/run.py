@@ -75,7 +75,8 @@ examples:
 
         def idle():
             nonlocal printed
-            if args.quiet:
+            # the timeline is rebuilt (sorted) only when it has grown, not on every idle tick
+            if args.quiet or len(timeline.health) + len(timeline.events) == printed:
                 return
             lines = timeline.lines(0.0)
             for line in lines[printed:]:

@@ -68,7 +68,6 @@ examples:
         ecu = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
         gw = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
         truth: list[dict] = []
-        labels = None
         sent = 0
         seen_by_ecu = 0
         wall0 = time.perf_counter()
