@@ -168,3 +168,62 @@ def test_sim_command_sends_onto_a_virtual_bus():
         rx.shutdown()
     ref = run_scenario(Scenario(duration_s=0.3))
     assert [bytes(m.data) for m in got] == [bytes(f.data) for f in ref.frames]
+
+
+def _edge_and_random_values(rng, sig, n):
+    """Physical values for one signal: its limits, just inside/outside them, half-quantum ties
+    (where rounding decides), values far outside, infinities, integers, and uniform draws."""
+    lo, hi, q, off = float(sig.minimum), float(sig.maximum), float(sig.scale), float(sig.offset)
+    edges = [lo, hi, lo - q, hi + q, lo + q / 2, hi - q / 2, lo - 1e-9, hi + 1e-9, -1e12, 1e12,
+             float("inf"), float("-inf"), 0.0, -0.0, int(lo), int(hi)]
+    ties = [off + (k + 0.5) * q for k in rng.integers(0, int((hi - lo) / q), size=n // 4)]
+    uni = rng.uniform(lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo), size=n).tolist()
+    ints = rng.integers(int(lo) - 2, int(hi) + 3, size=n // 8).tolist()
+    return edges + ties + uni + ints
+
+
+def test_ecu_packing_is_bit_identical_to_cantools_encode_with_the_cantools_e2e_crc():
+    """The ECU's prepared packing against cantools' Message.encode + compute_profile2_crc (the
+    packing it replaced): same bytes for every message on thousands of values per signal."""
+    from sim.ecu import EcuFrameEncoder
+    db = load_database()
+    enc = EcuFrameEncoder()
+    rng = np.random.default_rng(20261213)
+    for name in ECU_MESSAGES:
+        m = db.get_message_by_name(name)
+        did = e2e_data_id(m)
+        data_sigs = [s for s in m.signals if s.name not in ("CRC", "Counter")]
+        columns = {s.name: _edge_and_random_values(rng, s, 3000) for s in data_sigs}
+        rows = max(len(c) for c in columns.values())
+        counter = enc.msgs[name].counter
+        for r in range(rows):
+            vals = {k: c[(r + 31 * i) % len(c)] for i, (k, c) in enumerate(columns.items())}  # edges meet other values
+            got = enc.payload(name, vals)
+            clipped = {s.name: min(max(vals[s.name], s.minimum), s.maximum) for s in data_sigs}
+            want = bytearray(m.encode({"CRC": 0, "Counter": counter, **clipped}, scaling=True, padding=False,
+                                      strict=False))
+            want[0] = compute_profile2_crc(bytes(want), did)
+            assert got == bytes(want), (name, vals)
+            counter = (counter + 1) & 0x0F
+
+
+def test_ecu_profile2_crc_equals_cantools_on_random_payloads_and_every_data_id():
+    from sim.ecu import profile2_crc
+    rng = np.random.default_rng(7)
+    for did in range(256):
+        for length in (2, 3, 8, 8, 8, 64):
+            payload = rng.integers(0, 256, size=length, dtype=np.uint8).tobytes()
+            assert profile2_crc(payload, did) == compute_profile2_crc(payload, did)
+    for payload in (bytes(8), b"\xff" * 8, bytes(range(8)), b"\x00\x01"):
+        for did in (0, 1, 0x7F, 0x80, 0xFF):
+            assert profile2_crc(payload, did) == compute_profile2_crc(payload, did)
+    assert profile2_crc(bytearray(b"\x00\x01"), 5) == compute_profile2_crc(b"\x00\x01", 5)
+
+
+def test_ecu_packing_refuses_a_value_it_cannot_encode():
+    from sim.ecu import EcuFrameEncoder
+    enc = EcuFrameEncoder()
+    with pytest.raises(ValueError):
+        enc.payload("APU_EngineData1", {"RotorSpeed": float("nan"), "EGT": 700.0, "FuelFlow": 50.0})
+    with pytest.raises(KeyError):
+        enc.payload("APU_EngineData1", {"RotorSpeed": 100.0, "EGT": 700.0})
