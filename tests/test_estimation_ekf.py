@@ -148,6 +148,26 @@ def test_nis_and_dof_reported():
     assert ekf.nis > 0
 
 
+@pytest.mark.parametrize("valid", [[True] * 5, [True, False, True, True, False], [False, True, False, False, False]])
+def test_nis_equals_the_innovation_form_with_the_prior_covariance(valid):
+    """NIS = r_a^T S_a^-1 r_a with S_a = H_a P_pred H_a^T + R_a, computed here from P_pred directly."""
+    cfg = load_config()
+    rows = _synthetic(ApuModel(ModelParams.from_config(cfg["model"])), 60, np.random.default_rng(5), missing=0.0)
+    ekf = build_ekf(cfg)
+    ekf.x = ekf.model.steady_state(rows[0][2])
+    ekf.t = 0.0
+    valid = np.array(valid)
+    idx = np.flatnonzero(valid)
+    for t, dt, u, y, _ in rows:
+        ekf.step(t, y, valid, u)
+        H, R = ekf.H[idx], ekf.R[np.ix_(idx, idx)]
+        r = y[idx] - H @ ekf.x_pred
+        S = H @ ekf.P_pred @ H.T + R
+        assert ekf.dof == idx.size
+        np.testing.assert_allclose(ekf.innovation[idx], r, rtol=1e-12)
+        np.testing.assert_allclose(ekf.nis, r @ np.linalg.solve(S, r), rtol=1e-8)
+
+
 def test_fast_path_f_and_jacobian_equal_the_readable_ones():
     model = ApuModel(ModelParams.from_config(load_config()["model"]))
     rng = np.random.default_rng(11)
@@ -164,3 +184,10 @@ def test_fast_path_f_and_jacobian_equal_the_readable_ones():
         xf = model.f_and_jacobian(F, x, u, dt)
         np.testing.assert_allclose(xf, model.f(x, u, dt), rtol=1e-13, atol=1e-9)
         np.testing.assert_allclose(F, model.jacobian_f(x, u, dt), rtol=1e-13, atol=1e-15)
+    # the decays are cached per dt: a repeated dt, and one that comes back, give the same results
+    x = model.steady_state(_profile(12.0))
+    for dt in (0.02, 0.02, 0.05, 0.02, 0.05, 0.05):
+        F = np.eye(N_STATE)
+        np.testing.assert_allclose(model.f_and_jacobian(F, x, _profile(12.0), dt), model.f(x, _profile(12.0), dt),
+                                   rtol=1e-13, atol=1e-9)
+        np.testing.assert_allclose(F, model.jacobian_f(x, _profile(12.0), dt), rtol=1e-13, atol=1e-15)

@@ -30,6 +30,9 @@ from scipy.linalg.lapack import dposv
 
 from gateway.estimation.model import N_MEAS, N_STATE, ApuModel
 
+_ALL_VALID = [True] * N_MEAS
+_NONE_GATED = [False] * N_MEAS
+
 
 class Ekf:
     """The filter's state (x, P) and its last step's by-products, in preallocated arrays."""
@@ -60,12 +63,14 @@ class Ekf:
         self._gated = [False] * m
         self._used = [False] * m
         self._sets: dict = {}
+        self._full_set = self._channel_set((True,) * m)
         self._q_last = None
         self._dt_last = None
         self._Qdt = np.zeros((n, n))
         self.nis = 0.0
         self.dof = 0
         self._gate_run = [0] * m
+        self._gating = False                       # some channel's gate run is under way
         self.K = np.zeros((n, 0))
 
     # ------------------------------------------------------------------------------------------
@@ -91,8 +96,8 @@ class Ekf:
         self.P_pred = P
 
     def _channel_set(self, used: tuple) -> tuple:
-        """Constants of one set of accepted channels: (idx or None, H_a, E, [-H_a | I_m], m,
-        D = blockdiag(P_pred, R_a) buffer, [H P | r] buffer) for the Joseph form M D M^T."""
+        """Constants of one set of accepted channels: (idx or None, H_a, H_a^T, R_a, E, [-H_a | I_m],
+        D = blockdiag(P_pred, R_a) buffer) for the Joseph form M D M^T."""
         c = self._sets.get(used)
         if c is None:
             idx = np.flatnonzero(used)
@@ -103,31 +108,25 @@ class Ekf:
             E = np.zeros((N_STATE, N_STATE + m))     # M = E + K [-H_a | I_m] = [I - K H_a | K]
             E[:, :N_STATE] = np.eye(N_STATE)
             Hm = np.hstack([-Ha, np.eye(m)])
-            c = (None if m == N_MEAS else idx, Ha, E, Hm, m, D, np.empty((m, N_STATE + 1)))
+            c = (None if m == N_MEAS else idx, Ha, np.ascontiguousarray(Ha.T), np.diag(self.r_var[idx]),
+                 E, Hm, D, self.r_var[idx].tolist())
             self._sets[used] = c
         return c
 
-    def update(self, y: np.ndarray, valid) -> None:
-        """Gate, then update with the accepted channels (Joseph form). Fills innovation, NIS."""
-        xp, Pp = self.x_pred, self.P_pred
-        HP = np.dot(self.H, Pp)                       # (m, n)
-        S_full = np.dot(HP, self._HT)
-        S_full += self.R                              # innovation covariance of all channels
-        s_diag = S_full.diagonal().tolist()
-        xl = xp.tolist()
-        yl = y.tolist() if hasattr(y, "tolist") else list(y)
-        vl = valid.tolist() if hasattr(valid, "tolist") else list(valid)
-        y_pred = [xl[0] + xl[10], xl[1], xl[2], xl[3], xl[4]]     # h(x) = [N + bN, T, P, W, V]
+    def _gate(self, yl: list, vl: list, y_pred: list, s_diag: list) -> tuple:
+        """Innovation, normalised innovation, gated and used flags per channel, and the accepted
+        innovations; a channel gated gate_max_consecutive times in a row is taken again."""
         nan = math.nan
         innov, norm, gated, used, r_used = [nan] * N_MEAS, [nan] * N_MEAS, [False] * N_MEAS, [False] * N_MEAS, []
-        run, gate, gmax = self._gate_run, self.gate_sigma, self.gate_max_consecutive
+        run, gate, gmax, sqrt = self._gate_run, self.gate_sigma, self.gate_max_consecutive, math.sqrt
         for i in range(N_MEAS):
             if not vl[i]:
                 run[i] = 0
                 continue
             r = yl[i] - y_pred[i]
-            z = r / math.sqrt(s_diag[i])
-            innov[i], norm[i] = r, z
+            z = r / sqrt(s_diag[i])
+            innov[i] = r
+            norm[i] = z
             if z > gate or z < -gate:
                 run[i] += 1
                 if run[i] <= gmax:
@@ -136,35 +135,71 @@ class Ekf:
             run[i] = 0
             used[i] = True
             r_used.append(r)
+        self._gating = any(run)
+        return innov, norm, gated, used, r_used
+
+    def update(self, y, valid) -> None:
+        """Gate, then update with the accepted channels (Joseph form). Fills innovation, NIS.
+
+        NIS without a second solve: with K = P H_a^T S_a^-1, H_a K = I - R_a S_a^-1, so
+        S_a^-1 r = R_a^-1 (r - H_a K r) = R_a^-1 (y_a - H_a x): NIS = sum_i r_i (y_i - h_i(x)) / R_ii,
+        the prior innovation times the posterior residual, channel by channel.
+        """
+        xp, Pp = self.x_pred, self.P_pred
+        HP = np.dot(self.H, Pp)                       # (m, n)
+        S_full = np.dot(HP, self._HT)
+        S_full += self.R                              # innovation covariance of all channels
+        s_diag = S_full.diagonal().tolist()
+        xl = xp.tolist()
+        yl = y if isinstance(y, list) else y.tolist()
+        vl = valid if isinstance(valid, list) else valid.tolist()
+        y_pred = [xl[0] + xl[10], xl[1], xl[2], xl[3], xl[4]]     # h(x) = [N + bN, T, P, W, V]
+        gate, sqrt = self.gate_sigma, math.sqrt
+        if vl == _ALL_VALID and not self._gating:
+            # the usual step: every channel valid and none held by the gate; one test for all five
+            innov = [a - b for a, b in zip(yl, y_pred)]
+            norm = [r / sqrt(v) for r, v in zip(innov, s_diag)]
+            if max(norm) <= gate and min(norm) >= -gate:
+                gated, used, r_used = _NONE_GATED, _ALL_VALID, innov
+            else:
+                innov, norm, gated, used, r_used = self._gate(yl, vl, y_pred, s_diag)
+        else:
+            innov, norm, gated, used, r_used = self._gate(yl, vl, y_pred, s_diag)
         self._y_pred, self._innov, self._norm, self._gated, self._used = y_pred, innov, norm, gated, used
         m = len(r_used)
         self.dof = m
         if m == 0:
             self.x, self.P, self.nis = xp, Pp, 0.0
             return
-        idx, Ha, E, Hm, _, D, rhs = self._channel_set(tuple(used))
+        c = self._full_set if m == N_MEAS else self._channel_set(tuple(used))
+        idx, Ha, HaT, Ra, E, Hm, D, r_var_a = c
         if idx is None:
             HPa, S = HP, S_full
-        else:
-            HPa = HP[idx]
-            S = S_full[idx][:, idx]
-        # one Cholesky solve S [K^T | w] = [H P | r]: K^T = S^-1 H P, w = S^-1 r
-        rhs[:, :N_STATE] = HPa
-        rhs[:, N_STATE] = r_used
-        _, sol, info = dposv(S, rhs, lower=1)
+        else:                                         # a partial set: its own products, no fancy indexing
+            HPa = np.dot(Ha, Pp)
+            S = np.dot(HPa, HaT)
+            S += Ra
+        # K^T = S^-1 H P by one Cholesky solve (LAPACK dposv)
+        _, KT, info = dposv(S, HPa, lower=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
-        K = sol[:, :N_STATE].T                        # P H^T S^-1
-        w = sol[:, N_STATE]
+        K = KT.T                                      # P H^T S^-1
         self.K = K
-        self.x = xp + np.dot(w, HPa)                  # x_pred + K r  (K r = (H P)^T S^-1 r)
+        x = xp + np.dot(r_used, KT)                   # x_pred + K r
+        self.x = x
         # Joseph form, P = (I - K H) P_pred (I - K H)^T + K R K^T, as M D M^T with
         # M = [I - K H | K], D = blockdiag(P_pred, R)
         Mj = np.dot(K, Hm)
         Mj += E
         D[:N_STATE, :N_STATE] = Pp
         self.P = np.dot(np.dot(Mj, D), Mj.T)
-        self.nis = sum([a * b for a, b in zip(r_used, w.tolist())])
+        xn = x.tolist()
+        post = [xn[0] + xn[10], xn[1], xn[2], xn[3], xn[4]]      # h(x) after the update
+        if idx is None:
+            nis = sum([r * (a - b) / v for r, a, b, v in zip(r_used, yl, post, r_var_a)])
+        else:
+            nis = sum([r * (yl[i] - post[i]) / v for r, i, v in zip(r_used, idx.tolist(), r_var_a)])
+        self.nis = nis
 
     # by-products of the last update as arrays (built on demand: the hot path keeps lists)
     @property

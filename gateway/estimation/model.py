@@ -140,6 +140,8 @@ class ApuModel:
         self.H[3, IW] = 1.0
         self.H[4, IV] = 1.0
         self._curve = np.asarray(self.p.start_curve, float)
+        self._decay_dt: float | None = None     # f_and_jacobian's cache of exp(-dt / tau)
+        self._decay: tuple = ()
 
     def speed_target(self, u: np.ndarray) -> tuple[float, bool]:
         """(N target, whether the start curve applies): the start curve while starting, else N_sp."""
@@ -253,7 +255,7 @@ class ApuModel:
         the three to each other). F's health block must already be the identity."""
         p = self.p
         xl = x.tolist()
-        ul = u.tolist()
+        ul = u if isinstance(u, list) else u.tolist()
         n, t, pp, w, v, dT, dP, eta, dV, a = xl[:10]
         mode, cmd, t_in = ul[U_MODE], ul[U_CMD], ul[U_TIN]
         nr = n / p.n_ref
@@ -262,11 +264,11 @@ class ApuModel:
         else:
             nr, dnr = p.nr_min, 0.0
         pr = ul[U_PAMB] / P_STD * T_STD / t_in        # q = W / (Nr pr) with this pr
-        en = math.exp(-dt / p.tau_n)
-        et = math.exp(-dt / p.tau_t)
-        ep = math.exp(-dt / p.tau_p)
-        ew = math.exp(-dt / p.tau_w)
-        ev = math.exp(-dt / p.tau_v)
+        if dt != self._decay_dt:                      # the lags' decays depend on dt alone: once per dt
+            self._decay_dt = dt
+            self._decay = (math.exp(-dt / p.tau_n), math.exp(-dt / p.tau_t), math.exp(-dt / p.tau_p),
+                           math.exp(-dt / p.tau_w), math.exp(-dt / p.tau_v), math.exp(-p.spool_d * dt))
+        en, et, ep, ew, ev, ek = self._decay
         gn, gt, gp, gw, gv = 1.0 - en, 1.0 - et, 1.0 - ep, 1.0 - ew, 1.0 - ev
         # speed target: the start curve while starting, else the set point (speed_target, inlined)
         target, starting = ul[U_SP], False
@@ -285,7 +287,6 @@ class ApuModel:
         out = x.copy()
         # N
         if unfuelled:
-            ek = math.exp(-p.spool_d * dt)
             den = 1.0 + p.spool_c / p.spool_d * n * (1.0 - ek)
             out[IN] = n * ek / den
             F[IN, IN] = ek / (den * den)
