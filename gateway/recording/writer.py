@@ -38,7 +38,6 @@ from typing import Any, Mapping
 import can
 from mcap._chunk_builder import ChunkBuilder
 from mcap.data_stream import RecordBuilder
-from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from gateway import __version__
@@ -108,22 +107,48 @@ def dumps(obj: Any) -> bytes:
 
 
 _MSG_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode, length, channel id, sequence, log/publish time
+_INDEX_HEAD = struct.Struct("<BQHI")   # MCAP MessageIndex record: opcode, length, channel id, records' length
+_OP_MESSAGE_INDEX = 0x07
+
+
+class _PackedMessageIndex:
+    """A chunk's MessageIndex for one channel, kept flat ([log_time, offset, log_time, offset, ...]) and
+    written with one struct call (mcap's MessageIndex.write makes two calls per entry). Same bytes."""
+
+    __slots__ = ("channel_id", "flat")
+
+    def __init__(self, channel_id: int, flat: list[int]):
+        self.channel_id = channel_id
+        self.flat = flat
+
+    @property
+    def records(self) -> list[tuple[int, int]]:
+        f = self.flat
+        return list(zip(f[0::2], f[1::2]))
+
+    def write(self, stream) -> None:
+        n = len(self.flat)
+        stream.write(_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + 8 * n, self.channel_id, 8 * n))
+        stream.write(struct.pack("<%dQ" % n, *self.flat))
 
 
 class _FastChunkBuilder(ChunkBuilder):
     """The mcap Writer's chunk builder, with a fast path for messages that are already encoded.
 
-    ``add_raw`` packs a Message record with one struct call into a bytearray and keeps the
-    message index; the Writer still finalises, compresses, indexes and summarises the chunks
-    (its statistics are brought up to date when each chunk ends). Same interface as
-    mcap._chunk_builder.ChunkBuilder, so the Writer's own add_message keeps working.
+    ``add_raw`` packs a Message record with one struct call into a bytearray and appends its
+    log time and offset to the channel's flat index list; the chunk's time range, the
+    MessageIndex records and the Writer's statistics are worked out once, when the chunk ends
+    (the Writer reads them only after ``end()``). The Writer still finalises, compresses,
+    indexes and summarises the chunks. Same interface as mcap._chunk_builder.ChunkBuilder, so
+    the Writer's own add_message keeps working.
     """
 
     def __init__(self, statistics) -> None:
         super().__init__()
         self._buf = bytearray()
         self._stats = statistics
-        self._raw_counts: dict[int, int] = {}
+        self._flat: dict[int, list[int]] = {}       # channel id -> [log_time, offset, ...] of this chunk
+        self._writer_counts: dict[int, int] = {}    # messages the Writer counted itself (add_message)
 
     @property
     def count(self) -> int:
@@ -141,56 +166,51 @@ class _FastChunkBuilder(ChunkBuilder):
         self._append_record(schema)
 
     def add_message(self, message) -> None:  # the Writer's path (statistics kept by the Writer)
-        self._index(message.channel_id, message.log_time)
-        self._append_record(message)
-
-    def _index(self, channel_id: int, log_time: int) -> None:
-        if self.num_messages == 0:
-            self.message_start_time = self.message_end_time = log_time
-        elif log_time < self.message_start_time:
-            self.message_start_time = log_time
-        elif log_time > self.message_end_time:
-            self.message_end_time = log_time
-        idx = self.message_indices.get(channel_id)
-        if idx is None:
-            idx = self.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
-        idx.records.append((log_time, len(self._buf)))
+        cid = message.channel_id
+        flat = self._flat.get(cid)
+        if flat is None:
+            flat = self._flat[cid] = []
+        flat.append(message.log_time)
+        flat.append(len(self._buf))
         self.num_messages += 1
+        self._writer_counts[cid] = self._writer_counts.get(cid, 0) + 1
+        self._append_record(message)
 
     def add_raw(self, channel_id: int, log_time: int, data: bytes) -> int:
         """Append one Message record; returns the chunk's size in bytes."""
         buf = self._buf
-        # _index inlined: this runs once per frame and per JSON record, and the call costs more than the work
-        if self.num_messages == 0:
-            self.message_start_time = self.message_end_time = log_time
-        elif log_time < self.message_start_time:
-            self.message_start_time = log_time
-        elif log_time > self.message_end_time:
-            self.message_end_time = log_time
-        idx = self.message_indices.get(channel_id)
-        if idx is None:
-            idx = self.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
-        idx.records.append((log_time, len(buf)))
+        flat = self._flat.get(channel_id)
+        if flat is None:
+            flat = self._flat[channel_id] = []
+        flat.append(log_time)
+        flat.append(len(buf))
         self.num_messages += 1
-        rc = self._raw_counts
-        rc[channel_id] = rc.get(channel_id, 0) + 1
         buf += _MSG_HEAD.pack(5, 22 + len(data), channel_id, 0, log_time, log_time)
         buf += data
         return len(buf)
 
     def end(self) -> bytes:
-        if self._raw_counts:
+        flat = self._flat
+        if flat:
+            self.message_start_time = min(min(f[0::2]) for f in flat.values())
+            self.message_end_time = max(max(f[0::2]) for f in flat.values())
+            # first-seen channel order, as mcap's builder keeps it: the index records come out the same
+            self.message_indices = {cid: _PackedMessageIndex(cid, f) for cid, f in flat.items()}
             st = self._stats
-            n = sum(self._raw_counts.values())
-            if st.message_count == 0:
-                st.message_start_time, st.message_end_time = self.message_start_time, self.message_end_time
-            else:
-                st.message_start_time = min(st.message_start_time, self.message_start_time)
-                st.message_end_time = max(st.message_end_time, self.message_end_time)
-            st.message_count += n
-            for cid, c in self._raw_counts.items():
-                st.channel_message_counts[cid] += c
-            self._raw_counts = {}
+            wc = self._writer_counts
+            raw = {cid: len(f) // 2 - wc.get(cid, 0) for cid, f in flat.items()}
+            n = sum(raw.values())
+            if n:
+                # (times of Writer-path messages were already in its statistics: min/max again is harmless)
+                if st.message_count == 0:
+                    st.message_start_time, st.message_end_time = self.message_start_time, self.message_end_time
+                else:
+                    st.message_start_time = min(st.message_start_time, self.message_start_time)
+                    st.message_end_time = max(st.message_end_time, self.message_end_time)
+                st.message_count += n
+                for cid, c in raw.items():
+                    if c:
+                        st.channel_message_counts[cid] += c
         data = bytes(self._buf)
         self._buf = bytearray()
         return data
@@ -200,7 +220,8 @@ class _FastChunkBuilder(ChunkBuilder):
         self.message_indices = {}
         self.message_start_time = 0
         self._buf = bytearray()
-        self._raw_counts = {}
+        self._flat = {}
+        self._writer_counts = {}
         self.num_messages = 0
 
 
@@ -249,6 +270,7 @@ class McapLog:
         self._channels: dict[str, int] = {}
         self._chan_json: dict[Any, str] = {None: "null"}
         self._suffix: dict[tuple[str, str], str] = {}
+        self._frame_templates: dict[tuple, str] = {}
         self._last_flush_ns: int | None = None
         self._last_flush_wall = time.monotonic()
 
@@ -335,21 +357,16 @@ class McapLog:
         if t - t != 0.0 or not 0.0 <= t < _MAX_T:  # NaN, infinity, or outside MCAP's unsigned ns
             t = time.time()
             ts_source = "host"
-        suffix = self._suffix.get((direction, ts_source))
-        if suffix is None:
-            suffix = self._make_suffix(direction, ts_source)
-        ch = msg.channel
-        cj = self._chan_json.get(ch)
-        if cj is None:
-            cj = self._chan_json[ch] = _json.dumps(str(ch))
         data = msg.data
-        payload = (
-            '{"t":%r,"id":%d,"ext":%s,"fd":%s,"brs":%s,"esi":%s,"rtr":%s,"err":%s,"dlc":%d,"data":"%s",'
-            '"channel":%s%s' % (
-                t, msg.arbitration_id, _B[msg.is_extended_id], _B[msg.is_fd], _B[msg.bitrate_switch],
-                _B[msg.error_state_indicator], _B[msg.is_remote_frame], _B[msg.is_error_frame],
-                msg.dlc, data.hex() if data else "", cj, suffix)
-        ).encode()
+        key = (msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch, msg.error_state_indicator,
+               msg.is_remote_frame, msg.is_error_frame, msg.dlc, msg.channel, direction, ts_source)
+        try:
+            template = self._frame_templates.get(key)
+        except TypeError:  # an unhashable channel: format without the cache
+            template = self._frame_template(key, keep=False)
+        if template is None:
+            template = self._frame_template(key)
+        payload = (template % (t, data.hex() if data else "")).encode()
         ns = int(t * _NS)
         with self._lock:
             self._busy = True
@@ -375,6 +392,30 @@ class McapLog:
         if self._close_requested:
             self.close()
 
+    def _frame_template(self, key: tuple, keep: bool = True) -> str:
+        """The /can/frames payload of a frame with these fields, with %r for t and %s for the data's hex.
+
+        Frames repeat the same id, flags, DLC and channel over and over, so everything but the
+        time and the data is formatted once per such combination (a bounded cache).
+        """
+        fid, ext, fd, brs, esi, rtr, err, dlc, ch, direction, ts_source = key
+        suffix = self._suffix.get((direction, ts_source))
+        if suffix is None:
+            suffix = self._make_suffix(direction, ts_source)
+        cj = self._chan_json.get(ch) if keep else None
+        if cj is None:
+            cj = _json.dumps(str(ch))
+            if keep:
+                self._chan_json[ch] = cj
+        template = ('{"t":%%r,"id":%d,"ext":%s,"fd":%s,"brs":%s,"esi":%s,"rtr":%s,"err":%s,"dlc":%d,"data":"%%s",'
+                    '"channel":%s%s' % (fid, _B[ext], _B[fd], _B[brs], _B[esi], _B[rtr], _B[err], dlc,
+                                        cj.replace("%", "%%"), suffix.replace("%", "%%")))
+        if keep:
+            if len(self._frame_templates) >= 4096:  # traffic on very many ids: start the cache afresh
+                self._frame_templates.clear()
+            self._frame_templates[key] = template
+        return template
+
     def _make_suffix(self, direction: str, ts_source: str) -> str:
         if direction not in _DIRECTIONS:
             raise ValueError(f"direction {direction!r}: must be one of {_DIRECTIONS}")
@@ -397,7 +438,27 @@ class McapLog:
             return
         if "t" not in obj:
             obj = {"t": t, **obj}
-        payload = dumps(obj)
+        self._write(cid, t, dumps(obj))
+
+    def wants(self, topic: str) -> bool:
+        """Every record is logged (one not written because the log failed is counted in log_errors)."""
+        return True
+
+    def json_text(self, topic: str, t: float, text: str) -> None:
+        """Record a message already serialised as compact JSON (exactly `dumps(obj)` of its dict, "t" first)."""
+        if self.closed or self._failed:
+            if not self.closed:
+                self.log_errors += 1
+            return
+        cid = self._channels.get(topic)
+        if cid is None:
+            raise ValueError(f"{topic}: no such channel (call add_channel(topic, schema) first)")
+        if cid < 0:
+            self.log_errors += 1
+            return
+        self._write(cid, t, text.encode())
+
+    def _write(self, cid: int, t: float, payload: bytes) -> None:
         if t - t != 0.0 or not 0.0 <= t < _MAX_T:
             t = time.time()
         ns = int(t * _NS)
