@@ -16,6 +16,13 @@ Nothing is lost: a frame is handed to the sink before anything can fail on it;
 a frame that cannot be used (unknown id, wrong DLC, failed CRC, remote, error,
 FD where classic is expected, from another node on the gateway's own ids) is
 counted by kind in /gateway/stats and kept in /can/frames.
+
+A sink has `frame(msg, direction, ts_source)`, `add_channel(topic, schema)` and
+`json(topic, t, obj)`; two optional methods let the pipeline do less per step:
+`wants(topic)` (False: the per-step records of that topic are not built at all)
+and `json_text(topic, t, text)` (the per-step records arrive as their compact
+JSON text, exactly what `gateway.recording.writer.dumps` makes of the dict, made
+from templates in `gateway.recording.jsontext` without building the dict).
 """
 
 from __future__ import annotations
@@ -30,12 +37,13 @@ from gateway.assembly import Assembler
 from gateway.codec.decode import FastDecoder
 from gateway.codec.e2e import CounterMonitor
 from gateway.codec.encode import GatewayEncoder
-from gateway.contract import ECU_MESSAGES, HYPOTHESES, INPUT_NAMES, MEASURED_NAMES, MODES
+from gateway.contract import AUXILIARY, ECU_MESSAGES, HYPOTHESES, INPUT_NAMES, MEASURED_NAMES, MODES
 from gateway.diagnosis import Diagnoser
 from gateway.estimation.model import STATE_NAMES
 from gateway.faults import FaultCatalogue
 from gateway.faults import dm1 as dm1_codec
 from gateway.recording import schemas
+from gateway.recording.jsontext import RecordText
 from gateway.trend.monitor import TrendMonitor
 
 
@@ -70,6 +78,9 @@ class CollectingSink:
     def add_channel(self, topic: str, schema: dict) -> None:
         self.schemas[topic] = schema
 
+    def wants(self, topic: str) -> bool:
+        return self.topics is None or topic in self.topics
+
     def json(self, topic: str, t: float, obj: dict) -> None:
         if self.topics is None or topic in self.topics:
             self.records.setdefault(topic, []).append(obj)
@@ -100,6 +111,11 @@ def _num(v) -> float | None:
     return None if math.isnan(f) or math.isinf(f) else f
 
 
+# the records written at every estimator step: built only for a sink that wants them
+STEP_TOPICS = ("/apu/measurement", "/apu/estimate", "/apu/innovation", "/apu/posterior")
+_AUX_NAMES = tuple(a[0] for a in AUXILIARY)
+
+
 def _named(names, values) -> dict:
     """{name: value} with NaN and infinities as None (JSON has neither)."""
     return {n: (v if v == v and v not in (math.inf, -math.inf) else None) for n, v in zip(names, values.tolist())}
@@ -109,6 +125,7 @@ class Pipeline:
     def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus"):
         self.db = db
         self.config = config
+        self._text = RecordText(STATE_NAMES, MEASURED_NAMES, INPUT_NAMES, HYPOTHESES, _AUX_NAMES, MODES)
         self.sink = sink
         self.listen_only = listen_only
         self.ts_source = ts_source
@@ -153,6 +170,21 @@ class Pipeline:
         self.observers.append(self.trend.on_step)
 
     # -- setup --------------------------------------------------------------------------------
+    @property
+    def sink(self):
+        return self._sink
+
+    @sink.setter
+    def sink(self, sink) -> None:
+        """Also settles, once per sink, which per-step records are built and in which form."""
+        self._sink = sink
+        wants = getattr(sink, "wants", None)
+        want = {topic: wants is None or bool(wants(topic)) for topic in STEP_TOPICS}
+        self._want_measurement = want["/apu/measurement"]
+        self._want_estimator = (want["/apu/estimate"], want["/apu/innovation"], want["/apu/posterior"])
+        self._want_any_estimator = any(self._want_estimator)
+        self._json_text = getattr(sink, "json_text", None)
+
     def _register_channels(self) -> None:
         s = self.sink
         s.add_channel("/apu/measurement", schemas.measurement(self.db))
@@ -292,12 +324,13 @@ class Pipeline:
         st = self.stats
         st.vectors += 1
         self._update_comm(m.t)
-        self.sink.json("/apu/measurement", m.t, self._measurement_record(m))
+        if self._want_measurement:
+            self._log_measurement(m)
         step = self.diagnoser.step(m)
         self.last_step = step
         for observe in self.observers:
             observe(m, step)
-        if st.vectors % self.estimator_every_n == 0:
+        if self._want_any_estimator and st.vectors % self.estimator_every_n == 0:
             self._log_estimator(step)
         out: list[can.Message] = []
         changed = step.health_state != self.health_state
@@ -324,14 +357,56 @@ class Pipeline:
         d.update(m.aux)
         return d
 
+    def _log_measurement(self, m) -> None:
+        text = self._json_text
+        t = m.t
+        if text is not None and type(t) is float and tuple(m.aux) == _AUX_NAMES:
+            u = m.u.tolist()
+            u_valid = m.u_valid.tolist()
+            text("/apu/measurement", t, self._text.measurement(
+                t, m.y.tolist(), m.valid.tolist(), u, u_valid, u_valid[0], m.aux))
+        else:
+            self.sink.json("/apu/measurement", t, self._measurement_record(m))
+
     def _log_estimator(self, step) -> None:
+        text = self._json_text
+        if text is not None and type(step.t) is float and step.state_names == STATE_NAMES \
+                and len(step.posterior) == len(HYPOTHESES):
+            self._log_estimator_text(step, text)
+            return
+        want_est, want_innov, want_post = self._want_estimator
         t = step.t
         names = step.state_names
+        if want_est:
+            self._log_estimate_dict(step, t, names)
+        if want_innov:
+            self._log_innovation_dict(step, t)
+        if want_post:
+            self._log_posterior_dict(step, t)
+
+    def _log_estimator_text(self, step, text) -> None:
+        want_est, want_innov, want_post = self._want_estimator
+        t = step.t
+        rt = self._text
+        if want_est:
+            text("/apu/estimate", t, rt.estimate(t, step.state.tolist(), step.std.tolist()))
+        if want_innov:
+            nis = step.nis
+            text("/apu/innovation", t, rt.innovation(
+                t, step.innovation.tolist(), step.normalized.tolist(), None if nis is None else float(nis),
+                int(step.dof), step.gated.tolist()))
+        if want_post:
+            text("/apu/posterior", t, rt.posterior(t, step.posterior.tolist(), step.map_hypothesis,
+                                                   float(step.map_probability)))
+
+    def _log_estimate_dict(self, step, t, names) -> None:
         self.sink.json("/apu/estimate", t, {
             "t": t,
             "state": _named(names, step.state),
             "std": _named(names, step.std),
         })
+
+    def _log_innovation_dict(self, step, t) -> None:
         self.sink.json("/apu/innovation", t, {
             "t": t,
             "innovation": _named(MEASURED_NAMES, step.innovation),
@@ -339,6 +414,8 @@ class Pipeline:
             "nis": _num(step.nis), "dof": int(step.dof),
             "gated": [n for i, n in enumerate(MEASURED_NAMES) if step.gated[i]],
         })
+
+    def _log_posterior_dict(self, step, t) -> None:
         self.sink.json("/apu/posterior", t, {
             "t": t,
             "posterior": dict(zip(HYPOTHESES, step.posterior.tolist())),

@@ -1,6 +1,18 @@
-"""Sinks the shell hands to the pipeline: tee to several, and a recorder of the diagnosis timeline."""
+"""Sinks the shell hands to the pipeline: tee to several, and a recorder of the diagnosis timeline.
+
+Besides frame/add_channel/json, a sink may have `wants(topic)` and `json_text(topic, t, text)`
+(see gateway.pipeline): the pipeline then builds no per-step record nobody wants, and hands
+ready JSON text to a sink that writes text (the MCAP log) instead of a dict.
+"""
 
 from __future__ import annotations
+
+import json as _json
+
+
+def _wants(sink, topic: str) -> bool:
+    wants = getattr(sink, "wants", None)
+    return wants is None or bool(wants(topic))
 
 
 class TeeSink:
@@ -8,6 +20,22 @@ class TeeSink:
 
     def __init__(self, *sinks):
         self.sinks = [s for s in sinks if s is not None]
+        if any(hasattr(s, "json_text") for s in self.sinks):
+            self.json_text = self._json_text  # only then: a Tee of dict sinks gets dicts, never text
+
+    def wants(self, topic):
+        return any(_wants(s, topic) for s in self.sinks)
+
+    def _json_text(self, topic, t, text):
+        obj = None
+        for s in self.sinks:
+            jt = getattr(s, "json_text", None)
+            if jt is not None:
+                jt(topic, t, text)
+            elif _wants(s, topic):
+                if obj is None:
+                    obj = _json.loads(text)  # the same dict the pipeline would have built
+                s.json(topic, t, obj)
 
     def frame(self, msg, direction="rx", ts_source="bus"):
         for s in self.sinks:
@@ -25,6 +53,9 @@ class TeeSink:
 class NullSink:
     """Keeps nothing (a run without a log file)."""
 
+    def wants(self, topic):
+        return False
+
     def frame(self, msg, direction="rx", ts_source="bus"):
         pass
 
@@ -38,10 +69,30 @@ class NullSink:
 class TimelineSink:
     """Keeps the diagnosis timeline: fault-code events from /apu/health and gateway events."""
 
+    TOPICS = ("/apu/health", "/gateway/events", "/apu/posterior")
+
     def __init__(self):
         self.health: list[dict] = []
         self.events: list[dict] = []
-        self.last_posterior: dict | None = None
+        self._last_posterior: dict | None = None
+        self._last_posterior_text: str | None = None
+
+    @property
+    def last_posterior(self) -> dict | None:
+        """The latest /apu/posterior record (decoded from its text on demand: it is kept at every step)."""
+        if self._last_posterior_text is not None:
+            self._last_posterior = _json.loads(self._last_posterior_text)
+            self._last_posterior_text = None
+        return self._last_posterior
+
+    def wants(self, topic):
+        return topic in self.TOPICS
+
+    def json_text(self, topic, t, text):
+        if topic == "/apu/posterior":
+            self._last_posterior_text = text
+        elif topic in self.TOPICS:
+            self.json(topic, t, _json.loads(text))
 
     def frame(self, msg, direction="rx", ts_source="bus"):
         pass
@@ -55,7 +106,7 @@ class TimelineSink:
         elif topic == "/gateway/events":
             self.events.append(obj)
         elif topic == "/apu/posterior":
-            self.last_posterior = obj
+            self._last_posterior, self._last_posterior_text = obj, None
 
     def lines(self, t0: float = 0.0, extra: list[tuple[float, str]] = ()) -> list[str]:
         """Human-readable timeline, times relative to t0; `extra` adds (t, text) lines (forecasts)."""
