@@ -69,10 +69,11 @@ class GaussianMixtureLikelihood:
         logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
         self.const = np.log(self.weights) - 0.5 * logdet - 0.5 * d * LOG_2PI   # (C,)
         # hot path: z for all components in one product, z = A s - b, A = stacked Linv, b = Linv mu;
-        # g = const - 1/2 |z_c|^2 per component as one product with a block-summing matrix
-        self._A = self.Linv.reshape(C * d, d).copy()
-        self._b = np.einsum("cij,cj->ci", self.Linv, self.means).reshape(C * d)
-        self._Bsum = np.kron(np.eye(C), np.full((d, 1), -0.5))            # (C d, C)
+        # g = const - 1/2 |z_c|^2 per component as one product with a block-summing matrix. One more
+        # row (A 0, b -1) makes z's last entry 1, so the same product adds const: g = (z * z) B
+        self._A = np.vstack([self.Linv.reshape(C * d, d), np.zeros((1, d))])
+        self._b = np.concatenate([np.einsum("cij,cj->ci", self.Linv, self.means).reshape(C * d), [-1.0]])
+        self._Bsum = np.vstack([np.kron(np.eye(C), np.full((d, 1), -0.5)), self.const[None, :]])   # (C d + 1, C)
         self._starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self._first = [int(a) for a in self._starts]                          # a hypothesis' 1st component
         self._multi = [(h, int(a), int(a + k)) for h, (a, k) in enumerate(zip(self._starts, counts)) if k > 1]
@@ -89,7 +90,7 @@ class GaussianMixtureLikelihood:
         z = np.dot(self._A, s)
         z -= self._b
         z *= z
-        g = (np.dot(z, self._Bsum) + self.const).tolist()
+        g = np.dot(z, self._Bsum).tolist()
         out = [g[i] for i in self._first]
         exp = math.exp
         for h, a, b in self._multi:
