@@ -20,58 +20,79 @@ from gateway.contract import AUXILIARY, INPUTS, MEASURED, cycle_time_s
 from gateway.records import MeasurementVector
 
 
+_NAN = math.nan
+
+
 class Assembler:
+    """Latest value and time per channel in plain lists (y, u, aux order); numpy only for the vector.
+
+    At ~4 frames per step, per-element numpy assignment and small-array ufuncs cost more than
+    the work: values and times are Python floats, and a vector is three list comprehensions.
+    """
+
     def __init__(self, db, step_s: float = 0.02, stale_factor: float = 2.5, max_gap_s: float = 5.0):
         self.step_s = step_s
         self.max_gap_s = max_gap_s
-        # (message, signal) -> (array id, index); 0 = y, 1 = u, 2 = aux
+        # message -> [(signal, kind, index)]; kind 0 = y, 1 = u, 2 = aux
         self.slots: dict[str, list[tuple[str, int, int]]] = {}
         for kind, table in ((0, MEASURED), (1, INPUTS), (2, AUXILIARY)):
             for idx, (_, msg, sig, _) in enumerate(table):
                 self.slots.setdefault(msg, []).append((sig, kind, idx))
         self.stale_s = {m: stale_factor * (cycle_time_s(db.get_message_by_name(m)) or 1.0) for m in self.slots}
         n_y, n_u, n_a = len(MEASURED), len(INPUTS), len(AUXILIARY)
-        self.values = [np.full(n_y, np.nan), np.full(n_u, np.nan), np.full(n_a, np.nan)]
-        self.times = [np.full(n_y, -math.inf), np.full(n_u, -math.inf), np.full(n_a, -math.inf)]
-        self.limits = [np.zeros(n_y), np.zeros(n_u), np.zeros(n_a)]
+        self.values = [[_NAN] * n_y, [_NAN] * n_u, [_NAN] * n_a]
+        self.times = [[-math.inf] * n_y, [-math.inf] * n_u, [-math.inf] * n_a]
+        self.limits = [[0.0] * n_y, [0.0] * n_u, [0.0] * n_a]
         for msg, slots in self.slots.items():
             for _, kind, idx in slots:
-                self.limits[kind][idx] = self.stale_s[msg]
+                self.limits[kind][idx] = float(self.stale_s[msg])
+        # message -> [(signal, values list, times list, index)]: the lists themselves, no lookup per frame
+        self._targets = {msg: [(sig, self.values[kind], self.times[kind], idx) for sig, kind, idx in slots]
+                         for msg, slots in self.slots.items()}
+        self._aux_names = tuple(name for name, *_rest in AUXILIARY)
         self.last_step_t: float | None = None
         self.clock = -math.inf  # latest frame time seen
+
+    def restart_clock(self) -> None:
+        """A new time base: every value counts as never seen, the next frame steps."""
+        self.clock = -math.inf
+        self.last_step_t = None
+        for times in self.times:
+            times[:] = [-math.inf] * len(times)
 
     def invalidate(self, message: str) -> None:
         """Forget a message's values (its frame failed a check): its channels go invalid until the next good one."""
         for _, kind, idx in self.slots.get(message, ()):
-            self.values[kind][idx] = np.nan
+            self.values[kind][idx] = _NAN
 
     def add(self, frame: DecodedFrame) -> MeasurementVector | None:
         """Take a decoded, checked frame; return a vector when this frame completes a step."""
-        slots = self.slots.get(frame.name)
-        if slots is None:
+        targets = self._targets.get(frame.name)
+        if targets is None:
             return None
         t = frame.t
         vals = frame.values
-        for sig, kind, idx in slots:
+        for sig, values, times, idx in targets:
             v = vals.get(sig)
             if v is None:
-                self.values[kind][idx] = np.nan
+                values[idx] = _NAN
             else:
-                self.values[kind][idx] = v
-                self.times[kind][idx] = t
+                values[idx] = float(v)
+                times[idx] = t
         if t > self.clock:
             self.clock = t
         else:
             return None  # a late (reordered) frame updates values but never triggers a step
-        if self.last_step_t is None or t - self.last_step_t >= self.step_s - 1e-9 or t - self.last_step_t < 0:
+        last = self.last_step_t
+        if last is None or t - last >= self.step_s - 1e-9 or t - last < 0:
             self.last_step_t = t
             return self.vector(t)
         return None
 
     def vector(self, t: float) -> MeasurementVector:
-        fresh = [(t - self.times[k]) <= self.limits[k] for k in range(3)]
-        y = np.where(fresh[0], self.values[0], np.nan)
-        u = np.where(fresh[1], self.values[1], np.nan)
-        a = np.where(fresh[2], self.values[2], np.nan)
-        aux = {name: (None if math.isnan(a[i]) else float(a[i])) for i, (name, *_rest) in enumerate(AUXILIARY)}
-        return MeasurementVector(t, y, ~np.isnan(y), u, ~np.isnan(u), aux)
+        (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
+        y = np.array([v if t - tm <= lim else _NAN for v, tm, lim in zip(vy, ty, ly)])
+        u = np.array([v if t - tm <= lim else _NAN for v, tm, lim in zip(vu, tu, lu)])
+        aux = {name: (v if t - tm <= lim and v == v else None)
+               for name, v, tm, lim in zip(self._aux_names, va, ta, la)}
+        return MeasurementVector(t, y, y == y, u, u == u, aux)

@@ -111,6 +111,8 @@ def _num(v) -> float | None:
     return None if math.isnan(f) or math.isinf(f) else f
 
 
+_NEG_INF = -math.inf
+
 # the records written at every estimator step: built only for a sink that wants them
 STEP_TOPICS = ("/apu/measurement", "/apu/estimate", "/apu/innovation", "/apu/posterior")
 _AUX_NAMES = tuple(a[0] for a in AUXILIARY)
@@ -138,6 +140,7 @@ class Pipeline:
         self.encoder = GatewayEncoder(db)
         self.own_ids = self.encoder.own_ids
         self.ecu_names = set(ECU_MESSAGES)
+        self._ecu_list = tuple(ECU_MESSAGES)
         self.ecu_ids = {(db.get_message_by_name(n).frame_id, False) for n in ECU_MESSAGES}
         self.silence_timeout = c["silence_timeout_s"]
         self.max_gap_s = a["max_gap_s"]
@@ -205,7 +208,7 @@ class Pipeline:
     # -- the shell calls these ----------------------------------------------------------------
     def on_frame(self, msg: can.Message) -> list[can.Message]:
         """One received frame. Returns the frames to transmit (empty when listen-only)."""
-        self.sink.frame(msg, "rx", self.ts_source)   # first: nothing that follows can lose it
+        self._sink.frame(msg, "rx", self.ts_source)   # first: nothing that follows can lose it
         st = self.stats
         st.frames_rx += 1
         t = msg.timestamp
@@ -214,7 +217,7 @@ class Pipeline:
             st.errors["timestamp_invalid"] += 1
             time_ok = False
             t = self.now
-        if time_ok and self.now != -math.inf and abs(t - self.now) > self.max_gap_s:
+        elif self.now != _NEG_INF and abs(t - self.now) > self.max_gap_s:
             # A jump of the time base. One frame stamped far off (a corrupted timestamp) must not move
             # the clock for good (its checks still run, its values are not used); a new time base
             # (the ECU restarted, logs concatenated) is believed when the next frame confirms it.
@@ -225,54 +228,59 @@ class Pipeline:
                 time_ok = False
             else:
                 self._new_time_base(t)
+        now = self.now
         if time_ok:
             self._epoch_candidate = None
-            if t < self.now - 1e-3:
+            if t < now - 1e-3:
                 st.errors["timestamp_backwards"] += 1
-            elif t > self.now:
-                self.now = t
+            elif t > now:
+                self.now = now = t
         if msg.is_error_frame:
             st.errors["error_frame"] += 1
-            return self._schedule(self.now)
+            return self._schedule(now)
         if msg.is_remote_frame:
             st.errors["remote_frame"] += 1
-            return self._schedule(self.now)
-        key = (msg.arbitration_id, msg.is_extended_id)
-        if key in self.own_ids:
+            return self._schedule(now)
+        fid = msg.arbitration_id
+        ext = msg.is_extended_id
+        if (fid, ext) in self.own_ids:
             st.clashes += 1
-            self.event(t, "id_clash", f"frame 0x{msg.arbitration_id:X} on one of the gateway's own ids "
+            self.event(t, "id_clash", f"frame 0x{fid:X} on one of the gateway's own ids "
                                        "from another node (spoofing or id clash); ignored")
-            return self._schedule(self.now)
-        frame = self.decoder.decode(msg.arbitration_id, msg.is_extended_id, msg.data, t)
+            return self._schedule(now)
+        frame = self.decoder.decode(fid, ext, msg.data, t)
         if frame is None:
             st.unknown_ids += 1
             st.errors["unknown_id"] += 1
-            return self._schedule(self.now)
-        st.per_message[frame.name] += 1
-        if msg.is_fd and frame.name in self.ecu_names:
+            return self._schedule(now)
+        name = frame.name
+        st.per_message[name] += 1
+        ecu = name in self.ecu_names
+        if ecu and msg.is_fd:
             st.errors["fd_unexpected"] += 1
-            return self._schedule(self.now)
+            return self._schedule(now)
         if frame.problem is not None:
             st.errors[frame.problem] += 1
-            return self._schedule(self.now)
+            return self._schedule(now)
         if frame.counter is not None:
-            kind = self.counters.check(frame.name, frame.counter)
+            kind = self.counters.check(name, frame.counter)
             if kind is not None:
                 st.errors[kind] += 1
                 if kind == "counter_repeat":
                     # a repeated frame carries no new sample; a stuck counter is a frozen ECU
-                    return self._schedule(self.now)
-        for kind in frame.invalid.values():
-            st.errors[kind] += 1
+                    return self._schedule(now)
+        if frame.invalid:
+            for kind in frame.invalid.values():
+                st.errors[kind] += 1
         if not time_ok:
-            return self._schedule(self.now)
+            return self._schedule(now)
         st.decoded += 1
-        if frame.name in self.ecu_names:
-            self.last_good[frame.name] = t
-        out = []
+        if ecu:
+            self.last_good[name] = t
         vector = self.assembler.add(frame)
-        if vector is not None:
-            out.extend(self._step(vector))
+        if vector is None:
+            return self._schedule(now)
+        out = self._step(vector)
         out.extend(self._schedule(self.now))
         return out
 
@@ -280,11 +288,7 @@ class Pipeline:
         """Frame time jumped and the jump was confirmed: restart everything that is timed by it."""
         self.event(t, "time_base", f"frame time jumped from {self.now:.3f} s to {t:.3f} s; timing restarted")
         self.now = t
-        a = self.assembler
-        a.clock = -math.inf
-        a.last_step_t = None
-        for arr in a.times:
-            arr[:] = -math.inf
+        self.assembler.restart_clock()
         self.last_good.clear()
         self.next_due = {k: None for k in self.periods}
         self._comm_next = -math.inf
@@ -299,8 +303,23 @@ class Pipeline:
 
     # -- stages ---------------------------------------------------------------------------------
     def _update_comm(self, t: float) -> None:
-        ok = all(t - self.last_good.get(n, -math.inf) <= self.silence_timeout for n in self.ecu_names) and \
-            not any(self.counters.stuck(n, self.stuck_limit) for n in self.ecu_names)
+        """ECU comm is ok when every ECU message had a good frame within the silence timeout and
+        no rolling counter is stuck (runs at every step and every 10 ms of frame time)."""
+        ok = True
+        last_good = self.last_good
+        timeout = self.silence_timeout
+        for n in self._ecu_list:
+            g = last_good.get(n)
+            if g is None or not t - g <= timeout:
+                ok = False
+                break
+        if ok:
+            repeats = self.counters.repeats
+            limit = self.stuck_limit
+            for n in self._ecu_list:
+                if repeats.get(n, 0) >= limit:
+                    ok = False
+                    break
         if ok != self.comm_ok:
             self.comm_ok = ok
             self.diagnoser.set_comm_ok(ok, t)
@@ -318,7 +337,7 @@ class Pipeline:
         return "; ".join(parts) or "ECU traffic incomplete"
 
     def event(self, t: float, kind: str, text: str) -> None:
-        self.sink.json("/gateway/events", t, {"t": t, "kind": kind, "text": text})
+        self._sink.json("/gateway/events", t, {"t": t, "kind": kind, "text": text})
 
     def _step(self, m) -> list[can.Message]:
         st = self.stats
@@ -336,9 +355,9 @@ class Pipeline:
         changed = step.health_state != self.health_state
         self.health_state = step.health_state
         for ev in step.events:
-            self.sink.json("/apu/health", step.t, self._health_record(step, ev))
+            self._sink.json("/apu/health", step.t, self._health_record(step, ev))
         if changed and not step.events:
-            self.sink.json("/apu/health", step.t, self._health_record(step, None))
+            self._sink.json("/apu/health", step.t, self._health_record(step, None))
         if changed:
             out.extend(self._send_health(step.t))
         codes = tuple(step.alarms)
@@ -366,7 +385,7 @@ class Pipeline:
             text("/apu/measurement", t, self._text.measurement(
                 t, m.y.tolist(), m.valid.tolist(), u, u_valid, u_valid[0], m.aux))
         else:
-            self.sink.json("/apu/measurement", t, self._measurement_record(m))
+            self._sink.json("/apu/measurement", t, self._measurement_record(m))
 
     def _log_estimator(self, step) -> None:
         text = self._json_text
@@ -400,14 +419,14 @@ class Pipeline:
                                                    float(step.map_probability)))
 
     def _log_estimate_dict(self, step, t, names) -> None:
-        self.sink.json("/apu/estimate", t, {
+        self._sink.json("/apu/estimate", t, {
             "t": t,
             "state": _named(names, step.state),
             "std": _named(names, step.std),
         })
 
     def _log_innovation_dict(self, step, t) -> None:
-        self.sink.json("/apu/innovation", t, {
+        self._sink.json("/apu/innovation", t, {
             "t": t,
             "innovation": _named(MEASURED_NAMES, step.innovation),
             "normalized": _named(MEASURED_NAMES, step.normalized),
@@ -416,7 +435,7 @@ class Pipeline:
         })
 
     def _log_posterior_dict(self, step, t) -> None:
-        self.sink.json("/apu/posterior", t, {
+        self._sink.json("/apu/posterior", t, {
             "t": t,
             "posterior": dict(zip(HYPOTHESES, step.posterior.tolist())),
             "map": step.map_hypothesis, "map_probability": float(step.map_probability),
@@ -443,7 +462,7 @@ class Pipeline:
         if self.listen_only:
             return []
         for f in frames:
-            self.sink.frame(f, "tx", "host")
+            self._sink.frame(f, "tx", "host")
         self.stats.frames_tx += len(frames)
         return frames
 
@@ -485,7 +504,7 @@ class Pipeline:
         if not self.comm_ok and self.health_state != "COMM_FAULT" and self.last_step is not None:
             # no vector comes while the ECU is silent: the health state must still change
             self.health_state = "COMM_FAULT"
-            self.sink.json("/apu/health", t, {"t": t, "health_state": "COMM_FAULT", "decision": "unavailable",
+            self._sink.json("/apu/health", t, {"t": t, "health_state": "COMM_FAULT", "decision": "unavailable",
                                               "alarms": list(self.dm1_codes), "event": None})
             out = self._send_health(t)
         else:
@@ -519,7 +538,7 @@ class Pipeline:
                 rates[name] = (n - self._stats_prev_counts.get(name, 0)) / dt
         self._stats_prev_t = t
         self._stats_prev_counts = Counter(st.per_message)
-        self.sink.json("/gateway/stats", t, self.stats_record(t, rates))
+        self._sink.json("/gateway/stats", t, self.stats_record(t, rates))
 
     def stats_record(self, t: float, rates: dict | None = None) -> dict:
         st = self.stats
@@ -534,4 +553,4 @@ class Pipeline:
         """End of a replay or a run: the run's trend record and a final stats record."""
         if self.now != -math.inf:
             self.trend.finish(self.now)
-            self.sink.json("/gateway/stats", self.now, self.stats_record(self.now))
+            self._sink.json("/gateway/stats", self.now, self.stats_record(self.now))
