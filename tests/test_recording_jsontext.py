@@ -7,6 +7,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -14,7 +15,7 @@ from gateway.config import load_config
 from gateway.contract import AUXILIARY, HYPOTHESES, INPUT_NAMES, MEASURED_NAMES, MODES, load_database
 from gateway.estimation.model import STATE_NAMES
 from gateway.pipeline import STEP_TOPICS, CollectingSink, Pipeline, _named
-from gateway.recording.jsontext import RecordText
+from gateway.recording.jsontext import HAVE_ORJSON, RecordText
 from gateway.recording.writer import dumps
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
 from sim.scenario import Scenario, run_scenario
@@ -22,11 +23,20 @@ from sim.scenario import Scenario, run_scenario
 DB = load_database()
 CFG = load_config()
 AUX = tuple(a[0] for a in AUXILIARY)
-RT = RecordText(STATE_NAMES, MEASURED_NAMES, INPUT_NAMES, HYPOTHESES, AUX, MODES)
+RT = RecordText(STATE_NAMES, MEASURED_NAMES, INPUT_NAMES, HYPOTHESES, AUX, MODES, fast=False)
+# orjson's numbers (when installed): other spellings of exponents, the same floats
+FAST = RecordText(STATE_NAMES, MEASURED_NAMES, INPUT_NAMES, HYPOTHESES, AUX, MODES, fast=True)
 FRAMES = run_scenario(Scenario(duration_s=12.0, seed=5, fault="egt_overtemp")).frames
 
 # every float the records can meet, the ones JSON has no text for included
 floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 1e-7, 1e16, 5e-324]))
+
+
+def _same_record(text: str, d: dict) -> None:
+    """`text` reads back as the record dumps() writes for `d`: same keys in the same order, same floats."""
+    got, want = json.loads(text), json.loads(dumps(d))
+    assert got == want and list(got) == list(want)
+    assert json.dumps(got) == json.dumps(want)  # nested key order and -0.0 vs 0.0 too
 
 
 @settings(max_examples=300, deadline=None)
@@ -36,6 +46,7 @@ def test_estimate_text_is_the_dict_paths_text(values, t):
     state, std = values[:n], values[n:]
     d = {"t": t, "state": _named(STATE_NAMES, np.array(state)), "std": _named(STATE_NAMES, np.array(std))}
     assert RT.estimate(t, state, std) == dumps(d).decode()
+    _same_record(FAST.estimate(t, state, std), d)
 
 
 @settings(max_examples=300, deadline=None)
@@ -47,6 +58,7 @@ def test_innovation_text_is_the_dict_paths_text(values, nis, dof, gated, t):
          "nis": None if nis is None or not math.isfinite(nis) else nis, "dof": dof,
          "gated": [n for n, g in zip(MEASURED_NAMES, gated) if g]}
     assert RT.innovation(t, r, nr, nis, dof, gated) == dumps(d).decode()
+    _same_record(FAST.innovation(t, r, nr, nis, dof, gated), d)
 
 
 @settings(max_examples=300, deadline=None)
@@ -55,6 +67,7 @@ def test_innovation_text_is_the_dict_paths_text(values, nis, dof, gated, t):
 def test_posterior_text_is_the_dict_paths_text(post, map_h, map_p, t):
     d = {"t": t, "posterior": dict(zip(HYPOTHESES, post)), "map": map_h, "map_probability": map_p}
     assert RT.posterior(t, post, map_h, map_p) == dumps(d).decode()
+    _same_record(FAST.posterior(t, post, map_h, map_p), d)
 
 
 @settings(max_examples=300, deadline=None)
@@ -72,6 +85,7 @@ def test_measurement_text_is_the_dict_paths_text(y, valid, u, u_valid, mode, oil
     d["mode_name"] = MODES[mode] if u_valid[0] and 0 <= mode < len(MODES) else None
     d.update(aux)
     assert RT.measurement(t, y, valid, u, u_valid, u_valid[0], aux) == dumps(d).decode()
+    _same_record(FAST.measurement(t, y, valid, u, u_valid, u_valid[0], aux), d)
 
 
 class TextSink:
@@ -102,7 +116,11 @@ def _run(sink) -> Pipeline:
     return p
 
 
-def test_text_records_of_a_run_are_the_dict_records_of_the_same_run():
+@pytest.mark.parametrize("fast", [False, True] if HAVE_ORJSON else [False])
+def test_text_records_of_a_run_are_the_dict_records_of_the_same_run(monkeypatch, fast):
+    import gateway.pipeline as pipeline_module
+    monkeypatch.setattr(pipeline_module, "RecordText",
+                        lambda *a: RecordText(*a, fast=fast))
     by_dict = CollectingSink(keep_frames=False)
     _run(by_dict)
     by_text = TextSink()
@@ -111,7 +129,10 @@ def test_text_records_of_a_run_are_the_dict_records_of_the_same_run():
     for topic in STEP_TOPICS:
         want = by_dict.records[topic]
         assert len(want) > 400
-        assert by_text.text[topic] == [dumps(d).decode() for d in want]
+        if fast:
+            assert [json.loads(x) for x in by_text.text[topic]] == [json.loads(dumps(d)) for d in want]
+        else:
+            assert by_text.text[topic] == [dumps(d).decode() for d in want]
         assert topic not in by_text.records
     # a dict sink behind the Tee gets the same dicts, and only of the topics it asked for
     assert collect.records["/apu/measurement"] == by_dict.records["/apu/measurement"]

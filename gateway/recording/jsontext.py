@@ -6,11 +6,16 @@ Four records are logged at every estimator step (/apu/measurement, /apu/estimate
 made here directly: the keys, braces and commas of a record are fixed, only the
 numbers change, so each record is one ``%`` format of a template with its values.
 
-The text is exactly what :func:`gateway.recording.writer.dumps` gives for the dict the
-pipeline would otherwise build (tests check it, NaN and infinities included): keys in
-the same order, compact separators, floats as ``float.__repr__`` (the shortest text
-that reads back as the same float, which is what ``json`` writes), NaN and infinities
-as ``null``.
+Two ways to turn the numbers into text, the same record either way:
+
+- the standard library's (``stdlib``): ``float.__repr__`` through ``%r``, the text is then
+  exactly what :func:`gateway.recording.writer.dumps` gives for the record's dict (tests
+  check it, NaN and infinities included): keys in the same order, compact separators, NaN
+  and infinities as ``null``;
+- ``orjson`` when it is installed (``fast``): its float formatting (Ryu, shortest round-trip
+  text) is several times faster than ``float.__repr__``, which dominates these records.
+  Each number reads back as the same float; only the spelling of exponents can differ
+  (``1e-7`` for ``1e-07``, ``1e16`` for ``1e+16``). NaN and infinities are ``null`` too.
 
 Every formatter takes plain Python values (``ndarray.tolist()``), never numpy scalars:
 ``repr(np.float64(x))`` is ``np.float64(x)`` in numpy 2, not a JSON number.
@@ -22,6 +27,13 @@ import json
 from typing import Iterable, Sequence
 
 from gateway.recording.writer import dumps
+
+try:  # optional accelerator: every float as the shortest text that reads back as the same float
+    import orjson as _orjson
+except ImportError:  # pragma: no cover - depends on the environment
+    _orjson = None
+
+HAVE_ORJSON = _orjson is not None
 
 
 class _Null:
@@ -37,12 +49,12 @@ NULL = _Null()
 
 
 def _key(name: str) -> str:
-    return json.dumps(name)
+    return json.dumps(name).replace("%", "%%")
 
 
-def _object(names: Iterable[str]) -> str:
-    """Template of a flat object of numbers: {"a":%r,"b":%r}."""
-    return "{" + ",".join(_key(n).replace("%", "%%") + ":%r" for n in names) + "}"
+def _object(names: Iterable[str], ph: str) -> str:
+    """Template of a flat object of numbers: {"a":<ph>,"b":<ph>}."""
+    return "{" + ",".join(_key(n) + ":" + ph for n in names) + "}"
 
 
 def finite_or_null(values: Sequence[float]) -> list:
@@ -58,33 +70,46 @@ def _all_finite(values: Sequence[float]) -> bool:
 
 
 class RecordText:
-    """Formatters of the per-step records, for fixed name lists (state, measured, inputs, hypotheses)."""
+    """Formatters of the per-step records, for fixed name lists (state, measured, inputs, hypotheses).
+
+    `fast`: use orjson for the numbers (default: when it is installed); False: the standard
+    library only, byte for byte the dict path's text.
+    """
 
     def __init__(self, state_names: Sequence[str], measured_names: Sequence[str], input_names: Sequence[str],
-                 hypotheses: Sequence[str], aux_names: Sequence[str], modes: Sequence[str]):
+                 hypotheses: Sequence[str], aux_names: Sequence[str], modes: Sequence[str],
+                 fast: bool | None = None):
+        self.fast = HAVE_ORJSON if fast is None else bool(fast and HAVE_ORJSON)
         self.state_names = tuple(state_names)
         self.measured_names = tuple(measured_names)
         self.input_names = tuple(input_names)
         self.hypotheses = tuple(hypotheses)
         self.aux_names = tuple(aux_names)
-        self._n_state = len(self.state_names)
-        self._n_meas = len(self.measured_names)
         fixed = ("t",) + self.measured_names + self.input_names + ("mode_name",)
         if set(self.aux_names) & set(fixed):
             raise ValueError("auxiliary names must not repeat the measurement record's other keys")
+        # numbers go in as %r (stdlib: the values themselves) or %s (orjson: their text)
+        ph = "%s" if self.fast else "%r"
         # /apu/measurement: t, y by name, u by name, mode_name, aux by name
-        self._meas = ('{"t":%r,' + _object(self.measured_names + self.input_names)[1:-1]
-                      + ',"mode_name":%s' + "".join("," + _key(n).replace("%", "%%") + ":%r" for n in self.aux_names) + "}")
-        self._modes = [_key(m) for m in modes]
+        self._meas = ('{"t":' + ph + "," + _object(self.measured_names + self.input_names, ph)[1:-1]
+                      + ',"mode_name":%s' + "".join("," + _key(n) + ":" + ph for n in self.aux_names) + "}")
+        self._modes = [json.dumps(m) for m in modes]
         # /apu/estimate
-        self._est = '{"t":%r,"state":' + _object(self.state_names) + ',"std":' + _object(self.state_names) + "}"
+        self._est = ('{"t":' + ph + ',"state":' + _object(self.state_names, ph) + ',"std":'
+                     + _object(self.state_names, ph) + "}")
         # /apu/innovation (gated: the list of names, cached per mask)
-        self._innov = ('{"t":%r,"innovation":' + _object(self.measured_names) + ',"normalized":'
-                       + _object(self.measured_names) + ',"nis":%r,"dof":%d,"gated":%s}')
+        self._innov = ('{"t":' + ph + ',"innovation":' + _object(self.measured_names, ph) + ',"normalized":'
+                       + _object(self.measured_names, ph) + ',"nis":' + ph + ',"dof":%d,"gated":%s}')
         self._gated: dict[tuple, str] = {}
         # /apu/posterior
-        self._post = '{"t":%r,"posterior":' + _object(self.hypotheses) + ',"map":%s,"map_probability":%r}'
-        self._hyp = {h: _key(h) for h in self.hypotheses}
+        self._post = ('{"t":' + ph + ',"posterior":' + _object(self.hypotheses, ph) + ',"map":%s,"map_probability":'
+                      + ph + "}")
+        self._hyp = {h: json.dumps(h) for h in self.hypotheses}
+
+    @staticmethod
+    def _texts(values: list) -> list[str]:
+        """orjson's text of each value (a flat list of floats and None; None, NaN, infinities -> null)."""
+        return _orjson.dumps(values, default=float).decode()[1:-1].split(",")  # default: numpy scalars
 
     # ------------------------------------------------------------------ records
     def measurement(self, t: float, y: list, valid: list, u: list, u_valid: list, mode_ok: bool,
@@ -95,16 +120,25 @@ class RecordText:
         MODES[int(u[0])] when `mode_ok` (u[0] valid) and in range, else null. `aux` must hold
         exactly the aux names, in order (the assembler's), with floats or None.
         """
-        vals = [t if t - t == 0.0 else NULL]
-        for v, ok in zip(y, valid):
-            vals.append(v if ok and v - v == 0.0 else NULL)
-        for v, ok in zip(u, u_valid):
-            vals.append(v if ok and v - v == 0.0 else NULL)
         mode = "null"
         if mode_ok:
             k = int(u[0])
             if 0 <= k < len(self._modes):
                 mode = self._modes[k]
+        if self.fast:
+            vals = [t]
+            vals += [v if ok else None for v, ok in zip(y, valid)]
+            vals += [v if ok else None for v, ok in zip(u, u_valid)]
+            vals += aux.values()
+            parts = self._texts(vals)
+            n = 1 + len(y) + len(u)
+            parts.insert(n, mode)
+            return self._meas % tuple(parts)
+        vals = [t if t - t == 0.0 else NULL]
+        for v, ok in zip(y, valid):
+            vals.append(v if ok and v - v == 0.0 else NULL)
+        for v, ok in zip(u, u_valid):
+            vals.append(v if ok and v - v == 0.0 else NULL)
         vals.append(mode)
         for v in aux.values():
             vals.append(NULL if v is None or v - v != 0.0 else v)
@@ -113,6 +147,8 @@ class RecordText:
     def estimate(self, t: float, state: list, std: list) -> str:
         """{"t", "state": {name: x_i}, "std": {name: sqrt(P_ii)}}."""
         vals = [t, *state, *std]
+        if self.fast:
+            return self._est % tuple(self._texts(vals))
         if not _all_finite(vals):
             vals = finite_or_null(vals)
         return self._est % tuple(vals)
@@ -120,26 +156,35 @@ class RecordText:
     def innovation(self, t: float, innovation: list, normalized: list, nis: float | None, dof: int,
                    gated: list) -> str:
         """{"t", "innovation": {name: r_i}, "normalized": {name: r_i / sqrt(S_ii)}, "nis", "dof", "gated": [names]}."""
-        vals = [t, *innovation, *normalized]
-        if not _all_finite(vals):
-            vals = finite_or_null(vals)
         key = tuple(gated)
         g = self._gated.get(key)
         if g is None:
             g = self._gated[key] = dumps([n for n, on in zip(self.measured_names, key) if on]).decode()
-        vals.append(NULL if nis is None or nis - nis != 0.0 else nis)
+        vals = [t, *innovation, *normalized, nis]
+        if self.fast:
+            parts = self._texts(vals)
+            parts.append(dof)
+            parts.append(g)
+            return self._innov % tuple(parts)
+        if not _all_finite(vals[:-1]):
+            vals = finite_or_null(vals[:-1]) + [nis]
+        if nis is None or nis - nis != 0.0:
+            vals[-1] = NULL
         vals.append(dof)
         vals.append(g)
         return self._innov % tuple(vals)
 
     def posterior(self, t: float, posterior: list, map_hypothesis: str, map_probability: float) -> str:
         """{"t", "posterior": {hypothesis: P}, "map", "map_probability"}."""
-        vals = [t, *posterior]
-        if not _all_finite(vals):
-            vals = finite_or_null(vals)
         h = self._hyp.get(map_hypothesis)
         if h is None:
             h = json.dumps(map_hypothesis)
-        vals.append(h)
-        vals.append(map_probability if map_probability - map_probability == 0.0 else NULL)
+        vals = [t, *posterior, map_probability]
+        if self.fast:
+            parts = self._texts(vals)
+            parts.insert(len(parts) - 1, h)
+            return self._post % tuple(parts)
+        if not _all_finite(vals):
+            vals = finite_or_null(vals)
+        vals.insert(len(vals) - 1, h)
         return self._post % tuple(vals)
