@@ -146,7 +146,7 @@ class _HealthyModelFilter:
         self.q_frozen[HEALTH] = 0.0
         self.learn_s = float(_bconf(config).get("learn_s", 10.0))
         self.u = np.asarray(config["ekf"]["u_default"], float).copy()
-        self.init = np.zeros(5, bool)
+        self.init = [False] * 5
         self._steady_since: float | None = None
         self.testing = False
         self.config = config
@@ -171,20 +171,26 @@ class _HealthyModelFilter:
         if m is self._last_m:                 # the other baseline sharing this filter already stepped it
             return self.ekf
         self._last_m = m
-        uv = np.asarray(m.u_valid, bool) & np.isfinite(m.u)
-        self.u[uv] = np.asarray(m.u, float)[uv]
-        y = np.asarray(m.y, float)
-        valid = np.asarray(m.valid, bool) & np.isfinite(y)
-        new = valid & ~self.init
-        self.ekf.x[:5][new] = y[new]
-        self.init |= new
-        if self.u[0] in STEADY_MODES:
+        # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
+        isfinite = math.isfinite
+        u = self.u
+        for i, (v, ok) in enumerate(zip(np.asarray(m.u, float).tolist(), np.asarray(m.u_valid).tolist())):
+            if ok and isfinite(v):
+                u[i] = v                      # hold the last valid input
+        y = np.asarray(m.y, float).tolist()
+        valid = [bool(ok) and isfinite(v) for ok, v in zip(np.asarray(m.valid).tolist(), y)]
+        init, x = self.init, self.ekf.x
+        for i in range(5):
+            if valid[i] and not init[i]:      # a channel's first valid sample starts its state
+                x[i] = y[i]
+                init[i] = True
+        if u[0] in STEADY_MODES:
             if self._steady_since is None:
                 self._steady_since = m.t
         else:
             self._steady_since = None
         self.testing = self._steady_since is not None and m.t - self._steady_since >= self.learn_s
-        self.ekf.step(m.t, y, valid, self.u, self.q_frozen if self.testing else self.q_learn)
+        self.ekf.step(m.t, y, valid, u, self.q_frozen if self.testing else self.q_learn)
         return self.ekf
 
 
@@ -196,22 +202,32 @@ class CusumBaseline:
         self.k = float(bc.get("cusum_k", 0.5))
         self.h = float(bc.get("cusum_h", 8.0))
         self.f = _HealthyModelFilter.shared(config, self.name)
-        self.gp = np.zeros(5)
-        self.gm = np.zeros(5)
+        self.gp = [0.0] * 5
+        self.gm = [0.0] * 5
 
     def step(self, m: MeasurementVector) -> BaselineStep:
         ekf = self.f.step(m)
         if not self.f.testing:
-            self.gp[:] = 0.0
-            self.gm[:] = 0.0
+            self.gp = [0.0] * 5
+            self.gm = [0.0] * 5
             return BaselineStep(m.t, 0.0, "healthy")
-        z = np.nan_to_num(ekf.normalized, nan=0.0)
-        z = np.clip(z, -10.0, 10.0)
-        self.gp = np.maximum(0.0, self.gp + z - self.k)
-        self.gm = np.maximum(0.0, self.gm - z - self.k)
-        g = np.maximum(self.gp, self.gm)
-        i = int(np.argmax(g))
-        score = float(g[i])
+        # per channel, in plain Python with numpy's semantics (nan_to_num, clip, maximum returning
+        # its second argument on a tie, argmax the first maximum), so the numbers are the same
+        k = self.k
+        gp, gm = self.gp, self.gm
+        best, i = -math.inf, 0
+        for j, z in enumerate(ekf.normalized.tolist()):
+            if z != z:
+                z = 0.0                                   # a channel left out of the update
+            z = -10.0 if z < -10.0 else (10.0 if z > 10.0 else z)
+            a = gp[j] + z - k
+            gp[j] = a = 0.0 if a < 0.0 else a
+            b = gm[j] - z - k
+            gm[j] = b = 0.0 if b < 0.0 else b
+            g = a if a > b else b
+            if g > best:
+                best, i = g, j
+        score = float(best)
         decision = _CHANNEL_FAULT[MEASURED_NAMES[i]] if score > self.h else "healthy"
         return BaselineStep(m.t, score, decision)
 
@@ -224,16 +240,19 @@ class NisChi2Baseline:
         self.window = int(bc.get("nis_window", 50))
         self.z_alpha = float(bc.get("nis_z_alpha", 3.09))   # one-sided 0.999
         self.f = _HealthyModelFilter.shared(config, self.name)
-        self.buf: deque = deque(maxlen=self.window)
+        self.nis_buf: deque = deque(maxlen=self.window)
+        self.dof_buf: deque = deque(maxlen=self.window)
 
     def step(self, m: MeasurementVector) -> BaselineStep:
         ekf = self.f.step(m)
         if not self.f.testing:
-            self.buf.clear()
+            self.nis_buf.clear()
+            self.dof_buf.clear()
             return BaselineStep(m.t, 0.0, "healthy")
-        self.buf.append((ekf.nis, ekf.dof))
-        s = sum(b[0] for b in self.buf)
-        k = sum(b[1] for b in self.buf)
+        self.nis_buf.append(ekf.nis)
+        self.dof_buf.append(ekf.dof)
+        s = sum(self.nis_buf)      # summed afresh, oldest first (a running sum would drift in the last bits)
+        k = sum(self.dof_buf)
         if k == 0:
             return BaselineStep(m.t, 0.0, "healthy")
         # Wilson-Hilferty: (X/k)^(1/3) ~ N(1 - 2/(9k), 2/(9k))
