@@ -20,9 +20,9 @@ counted by kind in /gateway/stats and kept in /can/frames.
 A sink has `frame(msg, direction, ts_source)`, `add_channel(topic, schema)` and
 `json(topic, t, obj)`; two optional methods let the pipeline do less per step:
 `wants(topic)` (False: the per-step records of that topic are not built at all)
-and `json_text(topic, t, text)` (the per-step records arrive as their compact
-JSON text, exactly what `gateway.recording.writer.dumps` makes of the dict, made
-from templates in `gateway.recording.jsontext` without building the dict).
+and `json_text(topic, t, text)` (the per-step records arrive as JSON text, str or
+UTF-8 bytes, made by `gateway.recording.jsontext`: the same record, numbers that
+read back as the same floats).
 """
 
 from __future__ import annotations

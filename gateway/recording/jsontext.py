@@ -12,10 +12,11 @@ Two ways to turn the numbers into text, the same record either way:
   exactly what :func:`gateway.recording.writer.dumps` gives for the record's dict (tests
   check it, NaN and infinities included): keys in the same order, compact separators, NaN
   and infinities as ``null``;
-- ``orjson`` when it is installed (``fast``): its float formatting (Ryu, shortest round-trip
-  text) is several times faster than ``float.__repr__``, which dominates these records.
-  Each number reads back as the same float; only the spelling of exponents can differ
-  (``1e-7`` for ``1e-07``, ``1e16`` for ``1e+16``). NaN and infinities are ``null`` too.
+- ``orjson`` when it is installed (``fast``): the record's dict, in the same key order, through
+  ``orjson.dumps`` (UTF-8 bytes). Its float formatting (Ryu, shortest round-trip text) is
+  several times faster than ``float.__repr__``, which dominates these records, and it writes
+  NaN and infinities as ``null`` itself. Each number reads back as the same float; only the
+  spelling can differ (``1e-7`` or ``0.00001`` for ``1e-07`` and ``1e-05``, ``1e16`` for ``1e+16``).
 
 Every formatter takes plain Python values (``ndarray.tolist()``), never numpy scalars:
 ``repr(np.float64(x))`` is ``np.float64(x)`` in numpy 2, not a JSON number.
@@ -69,11 +70,16 @@ def _all_finite(values: Sequence[float]) -> bool:
     return s - s == 0.0
 
 
+def _dumps_fast(obj: dict) -> bytes:
+    """orjson's compact JSON (NaN and infinities -> null; numpy scalars as floats)."""
+    return _orjson.dumps(obj, default=float)
+
+
 class RecordText:
     """Formatters of the per-step records, for fixed name lists (state, measured, inputs, hypotheses).
 
-    `fast`: use orjson for the numbers (default: when it is installed); False: the standard
-    library only, byte for byte the dict path's text.
+    `fast`: orjson (default: when it is installed), each record as UTF-8 bytes; False: the
+    standard library only, each record as str, character for character the dict path's text.
     """
 
     def __init__(self, state_names: Sequence[str], measured_names: Sequence[str], input_names: Sequence[str],
@@ -94,6 +100,7 @@ class RecordText:
         self._meas = ('{"t":' + ph + "," + _object(self.measured_names + self.input_names, ph)[1:-1]
                       + ',"mode_name":%s' + "".join("," + _key(n) + ":" + ph for n in self.aux_names) + "}")
         self._modes = [json.dumps(m) for m in modes]
+        self._mode_names = tuple(modes)
         # /apu/estimate
         self._est = ('{"t":' + ph + ',"state":' + _object(self.state_names, ph) + ',"std":'
                      + _object(self.state_names, ph) + "}")
@@ -105,15 +112,11 @@ class RecordText:
         self._post = ('{"t":' + ph + ',"posterior":' + _object(self.hypotheses, ph) + ',"map":%s,"map_probability":'
                       + ph + "}")
         self._hyp = {h: json.dumps(h) for h in self.hypotheses}
-
-    @staticmethod
-    def _texts(values: list) -> list[str]:
-        """orjson's text of each value (a flat list of floats and None; None, NaN, infinities -> null)."""
-        return _orjson.dumps(values, default=float).decode()[1:-1].split(",")  # default: numpy scalars
+        self._meas_keys = ("t",) + self.measured_names + self.input_names
 
     # ------------------------------------------------------------------ records
     def measurement(self, t: float, y: list, valid: list, u: list, u_valid: list, mode_ok: bool,
-                    aux: dict) -> str:
+                    aux: dict) -> str | bytes:
         """{"t", <measured>: y or null, <inputs>: u or null, "mode_name", <aux>} (gateway.pipeline's record).
 
         `y`, `u` are lists of floats, `valid`, `u_valid` lists of bools; mode_name is
@@ -129,11 +132,10 @@ class RecordText:
             vals = [t]
             vals += [v if ok else None for v, ok in zip(y, valid)]
             vals += [v if ok else None for v, ok in zip(u, u_valid)]
-            vals += aux.values()
-            parts = self._texts(vals)
-            n = 1 + len(y) + len(u)
-            parts.insert(n, mode)
-            return self._meas % tuple(parts)
+            d = dict(zip(self._meas_keys, vals))
+            d["mode_name"] = self._mode_names[k] if mode != "null" else None
+            d.update(aux)
+            return _dumps_fast(d)
         vals = [t if t - t == 0.0 else NULL]
         for v, ok in zip(y, valid):
             vals.append(v if ok and v - v == 0.0 else NULL)
@@ -144,28 +146,29 @@ class RecordText:
             vals.append(NULL if v is None or v - v != 0.0 else v)
         return self._meas % tuple(vals)
 
-    def estimate(self, t: float, state: list, std: list) -> str:
+    def estimate(self, t: float, state: list, std: list) -> str | bytes:
         """{"t", "state": {name: x_i}, "std": {name: sqrt(P_ii)}}."""
-        vals = [t, *state, *std]
         if self.fast:
-            return self._est % tuple(self._texts(vals))
+            names = self.state_names
+            return _dumps_fast({"t": t, "state": dict(zip(names, state)), "std": dict(zip(names, std))})
+        vals = [t, *state, *std]
         if not _all_finite(vals):
             vals = finite_or_null(vals)
         return self._est % tuple(vals)
 
     def innovation(self, t: float, innovation: list, normalized: list, nis: float | None, dof: int,
-                   gated: list) -> str:
+                   gated: list) -> str | bytes:
         """{"t", "innovation": {name: r_i}, "normalized": {name: r_i / sqrt(S_ii)}, "nis", "dof", "gated": [names]}."""
         key = tuple(gated)
         g = self._gated.get(key)
         if g is None:
             g = self._gated[key] = dumps([n for n, on in zip(self.measured_names, key) if on]).decode()
-        vals = [t, *innovation, *normalized, nis]
         if self.fast:
-            parts = self._texts(vals)
-            parts.append(dof)
-            parts.append(g)
-            return self._innov % tuple(parts)
+            names = self.measured_names
+            return _dumps_fast({"t": t, "innovation": dict(zip(names, innovation)),
+                                "normalized": dict(zip(names, normalized)), "nis": nis, "dof": dof,
+                                "gated": [n for n, on in zip(names, key) if on]})
+        vals = [t, *innovation, *normalized, nis]
         if not _all_finite(vals[:-1]):
             vals = finite_or_null(vals[:-1]) + [nis]
         if nis is None or nis - nis != 0.0:
@@ -174,16 +177,15 @@ class RecordText:
         vals.append(g)
         return self._innov % tuple(vals)
 
-    def posterior(self, t: float, posterior: list, map_hypothesis: str, map_probability: float) -> str:
+    def posterior(self, t: float, posterior: list, map_hypothesis: str, map_probability: float) -> str | bytes:
         """{"t", "posterior": {hypothesis: P}, "map", "map_probability"}."""
         h = self._hyp.get(map_hypothesis)
         if h is None:
             h = json.dumps(map_hypothesis)
-        vals = [t, *posterior, map_probability]
         if self.fast:
-            parts = self._texts(vals)
-            parts.insert(len(parts) - 1, h)
-            return self._post % tuple(parts)
+            return _dumps_fast({"t": t, "posterior": dict(zip(self.hypotheses, posterior)), "map": map_hypothesis,
+                                "map_probability": map_probability})
+        vals = [t, *posterior, map_probability]
         if not _all_finite(vals):
             vals = finite_or_null(vals)
         vals.insert(len(vals) - 1, h)

@@ -444,8 +444,8 @@ class McapLog:
         """Every record is logged (one not written because the log failed is counted in log_errors)."""
         return True
 
-    def json_text(self, topic: str, t: float, text: str) -> None:
-        """Record a message already serialised as compact JSON (exactly `dumps(obj)` of its dict, "t" first)."""
+    def json_text(self, topic: str, t: float, text: str | bytes) -> None:
+        """Record a message already serialised as JSON (str, or UTF-8 bytes), an object with "t" first."""
         if self.closed or self._failed:
             if not self.closed:
                 self.log_errors += 1
@@ -456,7 +456,7 @@ class McapLog:
         if cid < 0:
             self.log_errors += 1
             return
-        self._write(cid, t, text.encode())
+        self._write(cid, t, text if type(text) is bytes else text.encode())
 
     def _write(self, cid: int, t: float, payload: bytes) -> None:
         if t - t != 0.0 or not 0.0 <= t < _MAX_T:
