@@ -115,16 +115,16 @@ class LiteralBayesBaseline:
 
     def step_with(self, m: MeasurementVector, d) -> BaselineStep:
         post = self.update(d.signature)
-        score = float(1.0 - post[0])
+        score = 1.0 - float(post[0])
         decision = HYPOTHESES[1 + int(np.argmax(post[1:]))] if score >= self.beta else "healthy"
-        return BaselineStep(m.t, score, decision, post.copy())
+        return BaselineStep(m.t, score, decision, post)     # never written in place: no copy
 
     def update(self, s: np.ndarray) -> np.ndarray:
-        """pi_k = p(s_k | F) pi_{k-1} / sum(...) in plain probabilities."""
+        """pi_k = p(s_k | F) pi_{k-1} / sum(...) in plain probabilities (a new array each step)."""
         like = np.exp(self.diag.classifier.lik.loglik(s))
         p = like * self.posterior
-        total = p.sum()
-        self.posterior = p / total if total > 0 and np.isfinite(total) else self.posterior
+        total = float(p.sum())
+        self.posterior = p / total if total > 0 and math.isfinite(total) else self.posterior
         return self.posterior
 
     def step(self, m: MeasurementVector) -> BaselineStep:
