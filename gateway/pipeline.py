@@ -167,6 +167,7 @@ class Pipeline:
         self.diagnoser.set_comm_ok(False, -math.inf)  # no ECU seen yet: COMM_FAULT until it is complete
         self._comm_next = -math.inf    # comm supervision runs every 10 ms of frame time, not per frame
         self._wake = -math.inf         # earliest time any periodic work falls due
+        self._due_min = -math.inf      # earliest deadline of the periodic frames and stats
         self._register_channels()
         # trend records (/apu/trend) and in-run forecasts (/apu/forecast) ride on every step
         self.trend = TrendMonitor(config, sink)
@@ -293,6 +294,7 @@ class Pipeline:
         self.next_due = {k: None for k in self.periods}
         self._comm_next = -math.inf
         self._wake = -math.inf
+        self._due_min = -math.inf
         self._stats_prev_t = None
 
     def tick(self, now: float) -> list[can.Message]:
@@ -509,24 +511,26 @@ class Pipeline:
             out = self._send_health(t)
         else:
             out = []
-        if self._due("health", t):
-            out.extend(self._send_health(t))
-        step = self.last_step
-        if self._due("probs", t) and step is not None:
-            out.extend(self._emit(self.encoder.fault_probabilities(t, step.posterior)))
-        if self._due("est", t) and step is not None:
-            est = {n: float(step.state[i]) for i, n in enumerate(step.state_names)}
-            out.extend(self._emit(self.encoder.estimates(t, est)))
-        if self._due("heartbeat", t):
-            state = "NO_ECU" if not self.comm_ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
-            out.extend(self._emit([self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx,
-                                                          self.stats.error_total(), self.stats.clashes)]))
-        if self._due("dm1", t):
-            out.extend(self._send_dm1(t))
-        if self._due("stats", t):
-            self._log_stats(t)
-        due = self.next_due.values()
-        self._wake = -math.inf if None in due else min(self._comm_next, *due)
+        if t >= self._due_min:  # (a lower bound: deadlines only move later between the checks)
+            if self._due("health", t):
+                out.extend(self._send_health(t))
+            step = self.last_step
+            if self._due("probs", t) and step is not None:
+                out.extend(self._emit(self.encoder.fault_probabilities(t, step.posterior)))
+            if self._due("est", t) and step is not None:
+                est = dict(zip(step.state_names, step.state.tolist()))
+                out.extend(self._emit(self.encoder.estimates(t, est)))
+            if self._due("heartbeat", t):
+                state = "NO_ECU" if not self.comm_ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
+                out.extend(self._emit([self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx,
+                                                              self.stats.error_total(), self.stats.clashes)]))
+            if self._due("dm1", t):
+                out.extend(self._send_dm1(t))
+            if self._due("stats", t):
+                self._log_stats(t)
+            due = self.next_due.values()
+            self._due_min = _NEG_INF if None in due else min(due)
+        self._wake = min(self._comm_next, self._due_min)
         return out
 
     def _log_stats(self, t: float) -> None:

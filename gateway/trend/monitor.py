@@ -116,6 +116,12 @@ class TrendMonitor:
         self._sample_next = -math.inf
         self._samples: deque = deque()
         self._z = NormalDist().inv_cdf(0.5 + float(self.fc["interval_level"]) / 2.0)
+        # the per-step thresholds, as floats once (on_step runs at every estimator step)
+        self._load_step_kw = float(tc["load_step_kw"])
+        self._bleed_step_pct = float(tc["bleed_step_pct"])
+        self._start_speed_fraction = float(tc["start_speed_fraction"])
+        self._steady_speed_band = float(tc["steady_speed_band"])
+        self._steady_hold_s = float(tc["steady_hold_s"])
         self._w_sched_ref = self._fuel_schedule(float(tc["reference_load_kw"]), float(tc["reference_bleed_pct"]),
                                                 1.0, 1.0)
         s0_ref = self._egt_schedule_ref(self._w_sched_ref)
@@ -145,16 +151,17 @@ class TrendMonitor:
     def on_step(self, m, step) -> None:
         t = float(step.t)
         x, sd = step.state, step.std
-        u, uv = m.u, m.u_valid
-        mode = float(u[U_MODE]) if uv[U_MODE] else (self._prev_mode if self._prev_mode is not None else -1.0)
+        xl = x.tolist()           # plain floats: numpy's per-element indexing costs more than the arithmetic
+        ul, uvl = m.u.tolist(), m.u_valid.tolist()
+        mode = ul[U_MODE] if uvl[U_MODE] else (self._prev_mode if self._prev_mode is not None else -1.0)
         dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), 1.0)
         self._last_t = t
         prev = self._prev_mode
-        load = float(u[U_LOAD]) if uv[U_LOAD] else (self._prev_load or 0.0)
-        bleed = float(u[U_BLEED]) if uv[U_BLEED] else (self._prev_bleed or 0.0)
+        load = ul[U_LOAD] if uvl[U_LOAD] else (self._prev_load or 0.0)
+        bleed = ul[U_BLEED] if uvl[U_BLEED] else (self._prev_bleed or 0.0)
         if prev is None or mode != prev or \
-                (self._prev_load is not None and abs(load - self._prev_load) > float(self.tc["load_step_kw"])) or \
-                (self._prev_bleed is not None and abs(bleed - self._prev_bleed) > float(self.tc["bleed_step_pct"])):
+                (self._prev_load is not None and abs(load - self._prev_load) > self._load_step_kw) or \
+                (self._prev_bleed is not None and abs(bleed - self._prev_bleed) > self._bleed_step_pct):
             self._last_change_t = t
             self._prev_load, self._prev_bleed = load, bleed
         self._prev_mode = mode
@@ -167,25 +174,25 @@ class TrendMonitor:
                 self.t_start = t
             if self.t_start is not None and not self.start_done:
                 self.cycle_has_data = True
-                egt = float(x[I_T])
+                egt = xl[I_T]
                 if self.peak_start_egt is None or egt > self.peak_start_egt:
                     self.peak_start_egt = egt
         if self.t_start is not None and not self.start_done and self.t95 is None and \
-                float(x[I_N]) >= float(self.tc["start_speed_fraction"]) * self.n_ref:
+                xl[I_N] >= self._start_speed_fraction * self.n_ref:
             self.t95 = t - self.t_start
         if self.t_start is not None and not self.start_done and mode in (MODE_RUN, MODE_LOAD, MODE_COOLDOWN):
             self.start_done = True
             self._emit_start(t, True)
         # steady running
-        steady = (mode in (MODE_RUN, MODE_LOAD) and abs(float(x[I_N]) / self.n_ref - 1.0) <= float(self.tc["steady_speed_band"])
-                  and t - self._last_change_t >= float(self.tc["steady_hold_s"]) and not (uv[U_STARTER] and u[U_STARTER] > 0.5))
+        steady = (mode in (MODE_RUN, MODE_LOAD) and abs(xl[I_N] / self.n_ref - 1.0) <= self._steady_speed_band
+                  and t - self._last_change_t >= self._steady_hold_s and not (uvl[U_STARTER] and ul[U_STARTER] > 0.5))
         h = x[5:]
         if steady:
             self.cycle_has_data = True
-            tin = float(u[U_TIN]) if uv[U_TIN] else T_STD
-            pamb = float(u[U_PAMB]) if uv[U_PAMB] else P_STD
+            tin = ul[U_TIN] if uvl[U_TIN] else T_STD
+            pamb = ul[U_PAMB] if uvl[U_PAMB] else P_STD
             theta, delta = tin / T_STD, pamb / P_STD
-            ratio = float(x[I_W]) / max(self._fuel_schedule(load, bleed, delta, theta), 1e-6)
+            ratio = xl[I_W] / max(self._fuel_schedule(load, bleed, delta, theta), 1e-6)
             self.acc.add(dt, h, sd[5:], tin, pamb, ratio)
             if not step.alarms and step.posterior[0] > 0.5:
                 self._baseline_sum += h
