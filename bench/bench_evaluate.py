@@ -1,5 +1,9 @@
 """The paper's experiment, end to end: evaluate_wall_s for the default protocol (120 cycles, 2 cores).
 
+The run is `apugw evaluate` as the issue describes it, with everything it does by default: the
+cycles, the scoring, the three PNG figures (about 1.5 s of matplotlib, partly overlapped with the
+last cycles) and the report files.
+
 Beside it, evaluate_sim_only_s: the bench ECU producing the same cycles' frames with no gateway
 (the part of the wall time that is the simulator's), in the same run. --quick runs 12 cycles and
 scales nothing: the figure is then named evaluate_wall_s_12_cycles.
@@ -40,7 +44,7 @@ def run(quick: bool = False) -> list:
         t0 = time.perf_counter()
         with open(os.devnull, "w") as null, contextlib.redirect_stdout(null), contextlib.redirect_stderr(null):
             rc = main(["evaluate", "--cycles", str(cycles), "--faulty", str(faulty), "--jobs", str(jobs),
-                       "--out", d, "--no-figures"])
+                       "--out", d])
         wall = time.perf_counter() - t0
     if rc != 0:
         raise RuntimeError(f"apugw evaluate exited {rc}")

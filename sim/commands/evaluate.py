@@ -93,28 +93,48 @@ examples:
         want = set()
         first_h = next((s.index for s in specs if s.fault is None), None)
         first_f = next((s.index for s in specs if s.fault not in (None, "hung_start")), None)
-        want |= {i for i in (first_h, first_f) if i is not None}
+        if not args.no_figures:
+            want |= {i for i in (first_h, first_f) if i is not None}
         results = []
         jobs = [(s, s.index in want) for s in specs]
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        onsets = {s.index: None for s in specs}
+        trace_figures: list[str] | None = None if not args.no_figures else []
+        traces: dict = {}
+
+        def collect(r: dict) -> None:
+            results.append(r)
+            if r.get("traces"):
+                traces[r["spec"]["index"]] = r["traces"]
+            onsets[r["spec"]["index"]] = r["labels"].get("onset_s")
+
         if args.jobs == 1:
             _init(cfg, proto)
             for k, j in enumerate(jobs):
-                results.append(_work(j))
+                collect(_work(j))
                 _progress(k + 1, len(jobs), wall0)
         else:
+            # the trace cycles first, so that Figures 1 and 2 (matplotlib's import and two plots,
+            # about a second) are drawn by this process while the last cycles still run on fewer
+            # workers than cores, instead of after them
+            jobs.sort(key=lambda j: not j[1])
             with ProcessPoolExecutor(max_workers=args.jobs, initializer=_init, initargs=(cfg, proto)) as ex:
                 futs = [ex.submit(_work, j) for j in jobs]
                 for k, f in enumerate(as_completed(futs)):
-                    results.append(f.result())
+                    collect(f.result())
                     _progress(k + 1, len(jobs), wall0)
+                    running = len(futs) - (k + 1)
+                    if trace_figures is None and running < args.jobs and len(traces) == len(want):
+                        trace_figures = write_trace_figures(out, traces, first_h, first_f, onsets, proto.beta)
         sys.stderr.write("\n")
         results.sort(key=lambda r: r["spec"]["index"])
-        wall = time.perf_counter() - wall0
-        report = aggregate(results, proto, cfg, wall)
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        traces = {r["spec"]["index"]: r.get("traces") for r in results if r.get("traces")}
-        figures = [] if args.no_figures else write_figures(out, report, traces, first_h, first_f, results, proto.beta)
+        report = aggregate(results, proto, cfg, 0.0)
+        if trace_figures is None:
+            trace_figures = write_trace_figures(out, traces, first_h, first_f, onsets, proto.beta)
+        figures = trace_figures + ([] if args.no_figures else [write_roc_figure(out, report)])
+        # the wall time of everything but writing the report's text: the cycles, the scoring, the figures
+        report["wall_s"] = time.perf_counter() - wall0
         report["figures"] = figures
         text = json.dumps(_clean(report), indent=2)
         (out / "results.json").write_text(text + "\n")
@@ -201,7 +221,9 @@ def _fault_ranges(results):
     return {f: {"min": lo, "max": hi} for f, (lo, hi) in ranges.items()}
 
 
-def write_figures(out: Path, report, traces, first_h, first_f, results, beta) -> list[str]:
+def write_trace_figures(out: Path, traces: dict, first_h, first_f, onsets: dict, beta: float) -> list[str]:
+    """Figure 1 (rotor speed over the first healthy cycle's start) and Figure 2 (posteriors around
+    the first faulty cycle's onset), from those cycles' traces."""
     from gateway.report import figures as fig
     written = []
     if first_h is not None and traces.get(first_h):
@@ -211,17 +233,21 @@ def write_figures(out: Path, report, traces, first_h, first_f, results, beta) ->
         written.append(str(p))
     if first_f is not None and traces.get(first_f):
         tr = traces[first_f]
-        onset = next((r["labels"].get("onset_s") for r in results if r["spec"]["index"] == first_f), None)
         p = out / "figure2_posterior.png"
-        fig.plot_posteriors(tr["posterior"], beta, onset, p)
+        fig.plot_posteriors(tr["posterior"], beta, onsets.get(first_f), p)
         written.append(str(p))
+    return written
+
+
+def write_roc_figure(out: Path, report: dict) -> str:
+    """Figure 3: the ROC curves of the method and the baselines."""
+    from gateway.report import figures as fig
     curves = {"method (EKF + HMM Bayes)": (report["roc"]["fpr"], report["roc"]["tpr"], report["auc"])}
     for name, b in report["baselines"].items():
         curves[name] = (b["roc"]["fpr"], b["roc"]["tpr"], b["auc"])
     p = out / "figure3_roc.png"
     fig.plot_roc(curves, p)
-    written.append(str(p))
-    return written
+    return str(p)
 
 
 def _pct(x):
