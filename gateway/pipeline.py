@@ -370,11 +370,13 @@ class Pipeline:
 
     def _measurement_record(self, m) -> dict:
         d = {"t": m.t}
-        for i, n in enumerate(MEASURED_NAMES):
-            d[n] = float(m.y[i]) if m.valid[i] else None
-        for i, n in enumerate(INPUT_NAMES):
-            d[n] = float(m.u[i]) if m.u_valid[i] else None
-        d["mode_name"] = MODES[int(m.u[0])] if m.u_valid[0] and 0 <= int(m.u[0]) < len(MODES) else None
+        for n, v, ok in zip(MEASURED_NAMES, m.y.tolist(), m.valid.tolist()):
+            d[n] = v if ok else None
+        u = m.u.tolist()
+        u_valid = m.u_valid.tolist()
+        for n, v, ok in zip(INPUT_NAMES, u, u_valid):
+            d[n] = v if ok else None
+        d["mode_name"] = MODES[int(u[0])] if u_valid[0] and 0 <= int(u[0]) < len(MODES) else None
         d.update(m.aux)
         return d
 

@@ -20,7 +20,8 @@ class TeeSink:
 
     def __init__(self, *sinks):
         self.sinks = [s for s in sinks if s is not None]
-        if any(hasattr(s, "json_text") for s in self.sinks):
+        self._text_routes = [(s, getattr(s, "json_text", None)) for s in self.sinks]
+        if any(jt is not None for _s, jt in self._text_routes):
             self.json_text = self._json_text  # only then: a Tee of dict sinks gets dicts, never text
 
     def wants(self, topic):
@@ -28,8 +29,7 @@ class TeeSink:
 
     def _json_text(self, topic, t, text):
         obj = None
-        for s in self.sinks:
-            jt = getattr(s, "json_text", None)
+        for s, jt in self._text_routes:
             if jt is not None:
                 jt(topic, t, text)
             elif _wants(s, topic):
