@@ -17,6 +17,22 @@ One step at time t_k with inputs u and a partial measurement y (valid mask)::
     P       = (I - K H_a) P_pred (I - K H_a)^T + K R_a K^T          (Joseph form)
     NIS     = r_a^T S_a^{-1} r_a,  dof = m
 
+How it is computed (the same quantities in fewer matrix products: on 11 states numpy's cost is
+per call, not per flop). P_pred, H P_pred and S are the blocks of the joint covariance of the
+predicted state and the measurement, one product with G = [F; H F]::
+
+    J = cov([x_pred; y]) = G P G^T + [[Q dt, Q dt H^T], [H Q dt, H Q dt H^T + R]]
+      = [[P_pred, P_pred H^T], [H P_pred, S]]
+
+and the Joseph form is the quadratic form of J with L = [I | -K] (K's columns at the accepted
+channels, zero at the others)::
+
+    L J L^T = P_pred - K H P_pred - P_pred H^T K^T + K S K^T
+            = (I - K H) P_pred (I - K H)^T + K R K^T
+
+NIS needs no second solve: H_a K = I - R_a S_a^-1, so S_a^-1 r_a = R_a^-1 (y_a - H_a x), and
+NIS = sum_i r_i (y_i - h_i(x)) / R_ii over the accepted channels.
+
 A channel that is stale or invalid is left out of that update (never fed as zero); with
 no channel left the step is a pure prediction (NIS 0, dof 0).
 """
@@ -45,6 +61,7 @@ class Ekf:
         self.q_density = np.asarray(q_density, float).copy()
         self.R = np.diag(np.asarray(r_sigma, float) ** 2)
         self.r_var = np.diag(self.R).copy()
+        self.r_var_list = self.r_var.tolist()
         self.x = np.asarray(x0, float).copy()
         self.P = np.diag(np.asarray(p0_sigma, float) ** 2)
         self.gate_sigma = float(gate_sigma)
@@ -52,21 +69,24 @@ class Ekf:
         self.dt_min, self.dt_max = float(dt_min), float(dt_max)
         self.t: float | None = None
         self.H = model.jacobian_h(self.x)
-        self._I = np.eye(n)
-        self.F = np.eye(n)
+        self.F = np.eye(n)                            # its own array: item writes into a view cost more
+        self._G = np.zeros((n + m, n))                # G = [F; H F] = [I; H] F
+        self._IH = np.vstack([np.eye(n), self.H])
+        self._L = np.zeros((n, n + m))                # [I | -K]
+        self._L[:, :n] = np.eye(n)
         self.x_pred = self.x.copy()
+        self.J = np.zeros((n + m, n + m))             # joint covariance of [x_pred; y]
         self.P_pred = self.P.copy()
-        self._HT = np.ascontiguousarray(self.H.T)
         self._y_pred = [0.0] * m
         self._innov = [math.nan] * m
         self._norm = [math.nan] * m
         self._gated = [False] * m
         self._used = [False] * m
         self._sets: dict = {}
-        self._full_set = self._channel_set((True,) * m)
         self._q_last = None
         self._dt_last = None
-        self._Qdt = np.zeros((n, n))
+        self._Rj = np.zeros((n + m, n + m))           # blockdiag(0, R)
+        self._Rj[n:, n:] = self.R
         self.nis = 0.0
         self.dof = 0
         self._gate_run = [0] * m
@@ -74,42 +94,40 @@ class Ekf:
         self.K = np.zeros((n, 0))
 
     # ------------------------------------------------------------------------------------------
-    # The hot path spends its time in numpy's per-call overhead (about 1 us a call on these tiny
+    # The hot path spends its time in numpy's per-call overhead (about 0.5 us a call on these tiny
     # arrays), not in arithmetic: the 5-channel bookkeeping (innovation, gate, NIS) is plain Python
-    # on lists, the matrix products are np.dot, and the per-channel-set constants (H_a, R_a, the
-    # Joseph-form buffers) are built once per set of accepted channels and cached.
+    # on lists, and the matrix work is five products a step (G P G^T, the solve, L J L^T; see the
+    # module docstring), on buffers allocated once.
 
     def predict(self, u: np.ndarray, dt: float, q_density: np.ndarray | None = None) -> None:
-        """x_pred = f(x, u, dt); P_pred = F P F^T + diag(q) dt."""
-        F = self.F
+        """x_pred = f(x, u, dt); J = G P G^T + Q_J(dt), whose blocks are P_pred, H P_pred and S."""
+        n = N_STATE
+        G, F = self._G, self.F
         self.x_pred = self.model.f_and_jacobian(F, self.x, u, dt)
+        np.dot(self._IH, F, out=G)
         q = self.q_density if q_density is None else q_density
-        # diag(q) cached per q array (by identity: replace q_density rather than editing it in place)
+        # Q_J cached per q array (by identity: replace q_density rather than editing it in place) and dt
         if q is not self._q_last:
-            self._Qdiag = np.diag(q)
+            Hq = self.H * q                            # H diag(q)
+            self._Qj_unit = np.block([[np.diag(q), Hq.T], [Hq, np.dot(Hq, self.H.T)]])
             self._q_last, self._dt_last = q, None
         if dt != self._dt_last:
-            self._Qdt = self._Qdiag * dt
+            self._Qj = self._Qj_unit * dt
+            self._Qj += self._Rj
             self._dt_last = dt
-        P = np.dot(np.dot(F, self.P), F.T)
-        P += self._Qdt
-        self.P_pred = P
+        J = np.dot(np.dot(G, self.P), G.T)
+        J += self._Qj
+        self.J = J
+        self.P_pred = J[:n, :n]
 
     def _channel_set(self, used: tuple) -> tuple:
-        """Constants of one set of accepted channels: (idx or None, H_a, H_a^T, R_a, E, [-H_a | I_m],
-        D = blockdiag(P_pred, R_a) buffer) for the Joseph form M D M^T."""
+        """Constants of one set of accepted channels: (idx, its columns in J and L, the index of S_a in J,
+        R_a's diagonal)."""
         c = self._sets.get(used)
         if c is None:
             idx = np.flatnonzero(used)
-            m = idx.size
-            Ha = self.H[idx].copy()
-            D = np.zeros((N_STATE + m, N_STATE + m))
-            D[N_STATE:, N_STATE:] = np.diag(self.r_var[idx])
-            E = np.zeros((N_STATE, N_STATE + m))     # M = E + K [-H_a | I_m] = [I - K H_a | K]
-            E[:, :N_STATE] = np.eye(N_STATE)
-            Hm = np.hstack([-Ha, np.eye(m)])
-            c = (None if m == N_MEAS else idx, Ha, np.ascontiguousarray(Ha.T), np.diag(self.r_var[idx]),
-                 E, Hm, D, self.r_var[idx].tolist())
+            cols = N_STATE + idx
+            c = (idx, cols, np.ix_(cols, cols), self.r_var[idx].tolist())
             self._sets[used] = c
         return c
 
@@ -139,17 +157,10 @@ class Ekf:
         return innov, norm, gated, used, r_used
 
     def update(self, y, valid) -> None:
-        """Gate, then update with the accepted channels (Joseph form). Fills innovation, NIS.
-
-        NIS without a second solve: with K = P H_a^T S_a^-1, H_a K = I - R_a S_a^-1, so
-        S_a^-1 r = R_a^-1 (r - H_a K r) = R_a^-1 (y_a - H_a x): NIS = sum_i r_i (y_i - h_i(x)) / R_ii,
-        the prior innovation times the posterior residual, channel by channel.
-        """
-        xp, Pp = self.x_pred, self.P_pred
-        HP = np.dot(self.H, Pp)                       # (m, n)
-        S_full = np.dot(HP, self._HT)
-        S_full += self.R                              # innovation covariance of all channels
-        s_diag = S_full.diagonal().tolist()
+        """Gate, then update with the accepted channels (Joseph form as L J L^T). Fills innovation, NIS."""
+        n = N_STATE
+        xp, J = self.x_pred, self.J
+        s_diag = J.diagonal()[n:].tolist()            # S_ii
         xl = xp.tolist()
         yl = y if isinstance(y, list) else y.tolist()
         vl = valid if isinstance(valid, list) else valid.tolist()
@@ -169,16 +180,15 @@ class Ekf:
         m = len(r_used)
         self.dof = m
         if m == 0:
-            self.x, self.P, self.nis = xp, Pp, 0.0
+            self.x, self.P, self.nis = xp, self.P_pred.copy(), 0.0
             return
-        c = self._full_set if m == N_MEAS else self._channel_set(tuple(used))
-        idx, Ha, HaT, Ra, E, Hm, D, r_var_a = c
-        if idx is None:
-            HPa, S = HP, S_full
-        else:                                         # a partial set: its own products, no fancy indexing
-            HPa = np.dot(Ha, Pp)
-            S = np.dot(HPa, HaT)
-            S += Ra
+        L = self._L
+        if m == N_MEAS:
+            idx, r_var_a = None, self.r_var_list
+            HPa, S = J[n:, :n], J[n:, n:]
+        else:                                         # a partial set: its rows of H P and S
+            idx, cols, cols2, r_var_a = self._channel_set(tuple(used))
+            HPa, S = J[cols, :n], J[cols2]
         # K^T = S^-1 H P by one Cholesky solve (LAPACK dposv)
         _, KT, info = dposv(S, HPa, lower=1)
         if info != 0:
@@ -187,12 +197,13 @@ class Ekf:
         self.K = K
         x = xp + np.dot(r_used, KT)                   # x_pred + K r
         self.x = x
-        # Joseph form, P = (I - K H) P_pred (I - K H)^T + K R K^T, as M D M^T with
-        # M = [I - K H | K], D = blockdiag(P_pred, R)
-        Mj = np.dot(K, Hm)
-        Mj += E
-        D[:N_STATE, :N_STATE] = Pp
-        self.P = np.dot(np.dot(Mj, D), Mj.T)
+        # Joseph form as L J L^T, L = [I | -K] (zero columns for the channels left out)
+        if idx is None:
+            np.negative(K, out=L[:, n:])
+        else:
+            L[:, n:] = 0.0
+            L[:, cols] = -K
+        self.P = np.dot(np.dot(L, J), L.T)
         xn = x.tolist()
         post = [xn[0] + xn[10], xn[1], xn[2], xn[3], xn[4]]      # h(x) after the update
         if idx is None:
