@@ -80,6 +80,12 @@ HEALTH_NAMES: tuple[str, ...] = STATE_NAMES[5:]
 IN, IT, IP, IW, IV, IDT, IDP, IETA, IDV, IA, IBN = range(N_STATE)
 # indices into u
 U_MODE, U_SP, U_CMD, U_LOAD, U_BLEED, U_STARTER, U_TIN, U_PAMB, U_TSTART = range(9)
+# flat indices (row * N_STATE + column) of the entries of F that f_and_jacobian writes
+_JAC_INDEX = (IN * N_STATE + IN, IN * N_STATE + IA,
+              IT * N_STATE + IT, IT * N_STATE + IW, IT * N_STATE + IN, IT * N_STATE + IDT,
+              IP * N_STATE + IP, IP * N_STATE + IN, IP * N_STATE + IDP,
+              IW * N_STATE + IW, IW * N_STATE + IETA,
+              IV * N_STATE + IV, IV * N_STATE + IN, IV * N_STATE + IDV)
 START_MODES = (1.0, 2.0)         # START, ACCEL (gateway.contract.MODES)
 UNFUELLED_MODES = (0.0, 6.0)     # OFF, SHUTDOWN: no fuel, the spool runs down
 P_STD = 101.325  # kPa, ISA sea level
@@ -142,6 +148,8 @@ class ApuModel:
         self._curve = np.asarray(self.p.start_curve, float)
         self._decay_dt: float | None = None     # f_and_jacobian's cache of exp(-dt / tau)
         self._decay: tuple = ()
+        self._jac_array = None                 # the F array f_and_jacobian last wrote, and a view of it
+        self._jac_view = None
 
     def speed_target(self, u: np.ndarray) -> tuple[float, bool]:
         """(N target, whether the start curve applies): the start curve while starting, else N_sp."""
@@ -254,6 +262,13 @@ class ApuModel:
         scalars for 11 states; `f` and `jacobian_f` are the readable versions and the tests hold
         the three to each other). F's health block must already be the identity."""
         p = self.p
+        if F is not self._jac_array:                 # item writes through a memoryview of F's buffer:
+            if F.shape != (N_STATE, N_STATE) or F.dtype != np.float64 or not F.flags.c_contiguous:
+                raise ValueError("F must be a C-contiguous float64 (n, n) array")
+            self._jac_array, self._jac_view = F, memoryview(F).cast("B").cast("d")   # ~3x cheaper
+        f = self._jac_view
+        (k_n_n, k_n_a, k_t_t, k_t_w, k_t_n, k_t_dt, k_p_p, k_p_n, k_p_dp,
+         k_w_w, k_w_eta, k_v_v, k_v_n, k_v_dv) = _JAC_INDEX
         xl = x.tolist()
         ul = u if isinstance(u, list) else u.tolist()
         n, t, pp, w, v, dT, dP, eta, dV, a = xl[:10]
@@ -289,38 +304,38 @@ class ApuModel:
         if unfuelled:
             den = 1.0 + p.spool_c / p.spool_d * n * (1.0 - ek)
             out[IN] = n * ek / den
-            F[IN, IN] = ek / (den * den)
-            F[IN, IA] = 0.0
+            f[k_n_n] = ek / (den * den)
+            f[k_n_a] = 0.0
             st = t_in + fa * w + dT
         else:
             sn = target * (1.0 - a) if starting else target
             out[IN] = sn + (n - sn) * en
-            F[IN, IN] = en
-            F[IN, IA] = -gn * target if starting else 0.0
+            f[k_n_n] = en
+            f[k_n_a] = -gn * target if starting else 0.0
             st = p.e0 + p.et * t_in + fa * w + p.eb * ul[U_BLEED] + p.el * ul[U_LOAD] + dT
         # T: s_T = ... + e1 W theta_in / (Nr pr) + dT
         out[IT] = st + (t - st) * et
-        F[IT, IT] = et
-        F[IT, IW] = gt * fa
-        F[IT, IN] = -gt * fa * w * dnr / nr
-        F[IT, IDT] = gt
+        f[k_t_t] = et
+        f[k_t_w] = gt * fa
+        f[k_t_n] = -gt * fa * w * dnr / nr
+        f[k_t_dt] = gt
         # P: s_P = p0 + p1 Nr + p2 Nr^2 + dP
         sp = p.p0 + (p.p1 + p.p2 * nr) * nr + dP
         out[IP] = sp + (pp - sp) * ep
-        F[IP, IP] = ep
-        F[IP, IN] = gp * (p.p1 + 2.0 * p.p2 * nr) * dnr
-        F[IP, IDP] = gp
+        f[k_p_p] = ep
+        f[k_p_n] = gp * (p.p1 + 2.0 * p.p2 * nr) * dnr
+        f[k_p_dp] = gp
         # W: s_W = (1 + eta)(w0 + w1 cmd)
         sw = (1.0 + eta) * base
         out[IW] = sw + (w - sw) * ew
-        F[IW, IW] = ew
-        F[IW, IETA] = gw * base
+        f[k_w_w] = ew
+        f[k_w_eta] = gw * base
         # V: s_V = v0 + v2 Nr^2 + dV
         sv = p.v0 + p.v2 * nr * nr + dV
         out[IV] = sv + (v - sv) * ev
-        F[IV, IV] = ev
-        F[IV, IN] = gv * 2.0 * p.v2 * nr * dnr
-        F[IV, IDV] = gv
+        f[k_v_v] = ev
+        f[k_v_n] = gv * 2.0 * p.v2 * nr * dnr
+        f[k_v_dv] = gv
         return out
 
     def steady_state_fast(self, u) -> list[float]:
