@@ -10,26 +10,48 @@ TABLE1 = ("rotor_speed", "egt", "oil_pressure")
 
 
 def _series(records: list[dict], key_path: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(t, value) of the records where the value at key_path is present (not None)."""
     t, v = [], []
-    for r in records:
-        x = r
-        for k in key_path:
-            x = x.get(k) if isinstance(x, dict) else None
-            if x is None:
-                break
-        if x is None:
-            continue
-        t.append(r["t"])
-        v.append(x)
+    ta, va = t.append, v.append
+    if len(key_path) == 1:                  # one lookup per record (the per-cycle hot cases)
+        k = key_path[0]
+        for r in records:
+            x = r.get(k)
+            if x is not None:
+                ta(r["t"])
+                va(x)
+    elif len(key_path) == 2:
+        k, k2 = key_path
+        for r in records:
+            d = r.get(k)
+            if isinstance(d, dict):
+                x = d.get(k2)
+                if x is not None:
+                    ta(r["t"])
+                    va(x)
+    else:
+        for r in records:
+            x = r
+            for k in key_path:
+                x = x.get(k) if isinstance(x, dict) else None
+                if x is None:
+                    break
+            if x is not None:
+                ta(r["t"])
+                va(x)
     return np.asarray(t, float), np.asarray(v, float)
+
+
+def _interp(series: tuple[np.ndarray, np.ndarray], times: np.ndarray) -> np.ndarray:
+    tt, tv = series
+    if len(tt) == 0:
+        return np.full(len(times), np.nan)
+    return np.interp(times, tt, tv, left=np.nan, right=np.nan)
 
 
 def truth_at(truth: list[dict], name: str, times: np.ndarray) -> np.ndarray:
     """Truth of `name` at `times`, linearly interpolated (truth is sampled at the plant's output rate)."""
-    tt, tv = _series(truth, (name,))
-    if len(tt) == 0:
-        return np.full(len(times), np.nan)
-    return np.interp(times, tt, tv, left=np.nan, right=np.nan)
+    return _interp(_series(truth, (name,)), times)
 
 
 def rmse_table(measurements: list[dict], estimates: list[dict], truth: list[dict],
@@ -50,8 +72,9 @@ def rmse_table(measurements: list[dict], estimates: list[dict], truth: list[dict
         common = np.intersect1d(np.round(tm, 6), np.round(te, 6))
         km = np.isin(np.round(tm, 6), common)
         ke = np.isin(np.round(te, 6), common)
-        tr_m = truth_at(truth, n, tm[km])
-        tr_e = truth_at(truth, n, te[ke])
+        truth_n = _series(truth, (n,))      # once for both interpolations
+        tr_m = _interp(truth_n, tm[km])
+        tr_e = _interp(truth_n, te[ke])
         em = ym[km] - tr_m
         ee = xe[ke] - tr_e
         em, ee = em[~np.isnan(em)], ee[~np.isnan(ee)]
