@@ -209,13 +209,16 @@ def bench_latency(samples: int = 300):
 
 def run(quick: bool = False) -> list:
     frames = _frames(40.0 if quick else 150.0, fault="egt_overtemp")
+    from gateway.recording.jsontext import HAVE_ORJSON
+    json_numbers = "orjson" if HAVE_ORJSON else "float.__repr__ (orjson not installed)"
     dec, dec_ref = bench_decode(frames)
     rep, rep_ref = bench_replay(frames)
     offered, sent, logged = bench_live(5.0 if quick else 30.0)
     p99, bus_p99, n = bench_latency(100 if quick else 300)
     return [
         Figure("decode_fps", dec, "decode_cantools_fps", dec_ref, f"{len(frames):,} ECU frames"),
-        Figure("replay_fps", rep, "replay_cantools_log_fps", rep_ref, "whole pipeline + MCAP, one core; target >= 50,000"),
+        Figure("replay_fps", rep, "replay_cantools_log_fps", rep_ref,
+               f"whole pipeline + MCAP, one core; per-step JSON numbers by {json_numbers}; target >= 50,000"),
         Figure("live_sustained_fps", logged / (5.0 if quick else 30.0), "live_offered_fps", offered,
                f"{sent:,} offered, {logged:,} in the log"),
         Figure("live_lost_frames", float(sent - logged), "live_offered_frames", float(sent), "target 0"),

@@ -126,19 +126,19 @@ class FastDecoder:
         plan = self.plans.get((frame_id, extended))
         if plan is None:
             return None
-        out = DecodedFrame(plan.name, frame_id, t, {})
         if len(data) != plan.length:
-            out.problem = "dlc"
-            return out
+            return DecodedFrame(plan.name, frame_id, t, {}, {}, "dlc")
+        counter = None
         if plan.data_id is not None:
             if not _crc_ok(data, plan.data_id):
-                out.problem = "crc"
-                out.counter = data[1] & 0x0F
-                return out
-            out.counter = data[1] & 0x0F
-        if plan.fast:
-            plan.unpack(int.from_bytes(data, "little"), out.values, out.invalid)
-            return out
+                return DecodedFrame(plan.name, frame_id, t, {}, {}, "crc", data[1] & 0x0F)
+            counter = data[1] & 0x0F
+        if plan.fast:  # the common case: one call of the message's straight-line unpacker
+            values: dict = {}
+            invalid: dict = {}
+            plan.unpack(int.from_bytes(data, "little"), values, invalid)
+            return DecodedFrame(plan.name, frame_id, t, values, invalid, None, counter)
+        out = DecodedFrame(plan.name, frame_id, t, {}, {}, None, counter)
         try:
             decoded = plan.message.decode(bytes(data), decode_choices=False, scaling=True)
         except Exception:  # cantools raises several types on a payload that does not fit

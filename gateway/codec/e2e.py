@@ -36,15 +36,28 @@ def crc8h2f(data: bytes | bytearray | memoryview, data_id: int) -> int:
     return crc ^ 0xFF
 
 
+def _crc8h2f_of_frame8(payload: bytes | bytearray, data_id: int) -> int:
+    """crc8h2f(payload[1:8], data_id) of an 8-byte frame: unrolled, two bytes per lookup."""
+    t2 = CRC8H2F_TABLE2
+    c = t2[((0xFF ^ payload[1]) << 8) | payload[2]]
+    c = t2[((c ^ payload[3]) << 8) | payload[4]]
+    c = t2[((c ^ payload[5]) << 8) | payload[6]]
+    c = t2[((c ^ payload[7]) << 8) | (data_id & 0xFF)]
+    return c ^ 0xFF
+
+
 def protect(payload: bytearray, data_id: int, counter: int) -> bytearray:
     """Write counter (mod 16) into byte 1's low nibble and the CRC into byte 0, in place."""
     payload[1] = (payload[1] & 0xF0) | (counter & 0x0F)
-    payload[0] = crc8h2f(memoryview(payload)[1:], data_id)
+    if len(payload) == 8:
+        payload[0] = _crc8h2f_of_frame8(payload, data_id)
+    else:
+        payload[0] = crc8h2f(memoryview(payload)[1:], data_id)
     return payload
 
 
 def crc_ok(payload: bytes | bytearray, data_id: int) -> bool:
-    if len(payload) == 8:  # the DBC's frames: unrolled, two bytes per lookup
+    if len(payload) == 8:  # the DBC's frames: _crc8h2f_of_frame8 inlined (this runs on every frame received)
         t2 = CRC8H2F_TABLE2
         c = t2[((0xFF ^ payload[1]) << 8) | payload[2]]
         c = t2[((c ^ payload[3]) << 8) | payload[4]]
