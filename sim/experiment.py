@@ -96,9 +96,9 @@ class ScoreTracker:
 def _method_score(step) -> tuple[float, str]:
     """Fault score 1 - P(healthy), the quantity the method's threshold rule tests against beta (a sensor
     fault's probability is spread over several mixture components), and the most probable fault."""
-    p = step.posterior
-    k = max(FAULT_IDX, key=lambda i: p[i])
-    return float(1.0 - p[0]), HYPOTHESES[k]
+    p = step.posterior.tolist()
+    k = max(FAULT_IDX, key=p.__getitem__)
+    return 1.0 - p[0], HYPOTHESES[k]
 
 
 def _baseline_score(out) -> tuple[float, str | None, bool]:
@@ -106,6 +106,15 @@ def _baseline_score(out) -> tuple[float, str | None, bool]:
     named = getattr(out, "decision", None)
     fired = named not in (None, "healthy", "none")
     return float(out.score), (named if fired else None), fired
+
+
+def baseline_stepper(bl):
+    """(m, diagnosis step) -> the baseline's step: a baseline that can reuse the method's own step
+    (same signature) does, the rest filter the measurement themselves. (Literal Bayes does not take
+    the method classifier's log-likelihoods: the Diagnoser may weigh or add to them.)"""
+    if hasattr(bl, "step_with"):
+        return bl.step_with
+    return lambda m, step: bl.step(m)
 
 
 def make_baselines(cfg) -> dict:
@@ -133,14 +142,15 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
     for name in baselines:
         trackers[name] = ScoreTracker(None, onset)
 
+    stepping = [(trackers[name].update, baseline_stepper(bl)) for name, bl in baselines.items()]
+    method_update = trackers["method"].update
+
     def observe(m, step):
         s, named = _method_score(step)
-        trackers["method"].update(m.t, s, named)
-        for name, bl in baselines.items():
-            # a baseline that can reuse the method's own step (same signature) does, the rest filter themselves
-            out = bl.step_with(m, step) if hasattr(bl, "step_with") else bl.step(m)
-            s, named, fired = _baseline_score(out)
-            trackers[name].update(m.t, s, named, fired)
+        method_update(m.t, s, named)
+        for update, baseline_step in stepping:
+            s, named, fired = _baseline_score(baseline_step(m, step))
+            update(m.t, s, named, fired)
 
     pipe.observers.append(observe)
     truth = []
