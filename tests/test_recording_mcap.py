@@ -362,3 +362,65 @@ def test_schema_violations_helper(full_log, tmp_path):
         log.json("/apu/posterior", 1.0, {"t": 1.0, "posterior": {"healthy": 2.0}, "map": "x", "map_probability": 1})
     v = schema_violations(tmp_path / "v.mcap")
     assert list(v) == ["/apu/posterior"] and len(v["/apu/posterior"]) == 1
+
+
+
+def test_message_indexes_and_statistics_of_the_fast_builder_match_the_chunks(tmp_path):
+    """Each chunk's MessageIndex records (packed by McapLog's chunk builder) point at that chunk's messages,
+    in order per channel, with their log times; the chunk indexes' time ranges and the statistics agree."""
+    from mcap.records import Chunk, ChunkIndex, MessageIndex, Statistics
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    path = tmp_path / "idx.mcap"
+    sent: dict[str, list[int]] = {}
+    with McapLog(path, chunk_size=4096) as log:
+        log.add_channel("/apu/health", schemas.health())
+        log.add_channel("/gateway/stats", schemas.stats())
+        for i, (msg, direction) in enumerate(sample_frames()):
+            log.frame(msg, direction)
+            sent.setdefault("/can/frames", []).append(int(msg.timestamp * 1e9))
+            if i % 7 == 0:
+                log.json("/apu/health", msg.timestamp, {"t": msg.timestamp, "health_state": "NORMAL",
+                                                        "decision": "healthy", "alarms": [], "event": None})
+                sent.setdefault("/apu/health", []).append(int(msg.timestamp * 1e9))
+            if i % 50 == 3:  # out of time order within the chunk, and a text record
+                t = msg.timestamp - 0.5
+                log.json_text("/gateway/stats", t, b'{"t":%r,"frames_rx":%d}' % (t, i))
+                sent.setdefault("/gateway/stats", []).append(int(t * 1e9))
+    with open(path, "rb") as f:
+        records = list(StreamReader(f, skip_magic=False, emit_chunks=True).records)
+    chunks = [r for r in records if isinstance(r, Chunk)]
+    assert len(chunks) >= 5
+    indexes: list[list] = []
+    for r in records:
+        if isinstance(r, Chunk):
+            indexes.append([])
+        elif isinstance(r, MessageIndex):
+            indexes[-1].append(r)
+    by_channel: dict[int, list[int]] = {}
+    for chunk, idx in zip(chunks, indexes):
+        data = chunk.data if chunk.compression == "" else __import__("zstandard").decompress(chunk.data)
+        messages = {}
+        offset = 0
+        for rec in breakup_chunk(chunk, validate_crc=True):
+            if type(rec).__name__ == "Message":
+                messages[offset] = rec
+            offset += 9 + int.from_bytes(data[offset + 1:offset + 9], "little")
+        assert sum(len(i.records) for i in idx) == len(messages)
+        for mi in idx:
+            for log_time, off in mi.records:
+                m = messages[off]
+                assert m.channel_id == mi.channel_id and m.log_time == log_time
+                by_channel.setdefault(mi.channel_id, []).append(log_time)
+        times = [m.log_time for m in messages.values()]
+        assert chunk.message_start_time == min(times) and chunk.message_end_time == max(times)
+    with open(path, "rb") as f:
+        summary_ = make_reader(f).get_summary()
+    topic = {cid: c.topic for cid, c in summary_.channels.items()}
+    assert {topic[cid]: times for cid, times in by_channel.items()} == sent
+    stats: Statistics = summary_.statistics
+    assert stats.message_count == sum(len(v) for v in sent.values())
+    assert {topic[cid]: n for cid, n in stats.channel_message_counts.items()} == {k: len(v) for k, v in sent.items()}
+    every = [t for v in sent.values() for t in v]
+    assert stats.message_start_time == min(every) and stats.message_end_time == max(every)
+    assert all(isinstance(ci, ChunkIndex) for ci in summary_.chunk_indexes)
