@@ -125,16 +125,20 @@ def make_baselines(cfg) -> dict:
 def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> dict:
     """One cycle through the CAN path and the gateway. Returns plain data (picklable)."""
     from gateway.contract import load_database
-    from gateway.evaluation.rmse import rmse_table
+    from gateway.evaluation.rmse import Table1Series
     from gateway.pipeline import CollectingSink, Pipeline
     from sim.scenario import ScenarioRun, random_scenario
 
     db = load_database()
     sc = random_scenario(spec.seed, fault=spec.fault, duration_s=p.duration_s, mismatch=p.mismatch,
                          noise_scale=p.noise_scale, drop_rate=p.drop_rate, jitter_ms=p.jitter_ms)
-    topics = {"/apu/measurement", "/apu/estimate"} | ({"/apu/posterior"} if traces else set())
+    # Table 1's series come straight from the vectors and steps (Table1Series: the values the
+    # pipeline would log); its records are collected only for the figures' trace cycles
+    topics = {"/apu/measurement", "/apu/estimate", "/apu/posterior"} if traces else set()
     sink = CollectingSink(keep_frames=False, topics=topics)
     pipe = Pipeline(db, cfg, sink, ts_source="recorded")
+    table1 = Table1Series(estimator_every_n=pipe.estimator_every_n)
+    add_step = table1.add_step
     run = ScenarioRun(sc)
     onset = run.scenario.onset_s if spec.fault else None
     trackers = {"method": ScoreTracker(p.beta, onset)}
@@ -146,6 +150,7 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
     method_update = trackers["method"].update
 
     def observe(m, step):
+        add_step(m, step)
         s, named = _method_score(step)
         method_update(m.t, s, named)
         for update, baseline_step in stepping:
@@ -170,16 +175,16 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
                     item = bus_pair[1].recv(0)
                 pipe.on_frame(item)
             elif kind == "truth":
-                truth.append(item)
+                table1.add_truth(item)
+                if traces:
+                    truth.append(item)
     finally:
         if bus_pair is not None:
             for b in bus_pair:
                 b.shutdown()
     pipe.finish()
     labels = run.labels
-    meas = sink.records.get("/apu/measurement", [])
-    est = sink.records.get("/apu/estimate", [])
-    table = rmse_table(meas, est, truth)
+    table = table1.table()
     hours = p.duration_s / 3600.0
     truth_name = spec.fault or "healthy"
     out = {
@@ -192,6 +197,7 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
                    "errors": pipe.stats.error_total()},
     }
     if traces:
-        out["traces"] = {"measurement": meas, "estimate": est, "truth": truth,
+        out["traces"] = {"measurement": sink.records.get("/apu/measurement", []),
+                         "estimate": sink.records.get("/apu/estimate", []), "truth": truth,
                          "posterior": sink.records.get("/apu/posterior", [])}
     return out

@@ -74,3 +74,38 @@ def test_bad_protocol_is_exit_2(tmp_path, capsys):
     assert "--faulty 9" in capsys.readouterr().err
     assert main(["evaluate", "--beta", "1.5", "--out", str(tmp_path)]) == 2
     assert "--beta" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("every_n", [1, 3])
+def test_table1_from_vectors_and_steps_equals_rmse_table_on_the_logged_records(every_n):
+    """The evaluation's Table 1 series are collected from the measurement vectors and diagnosis
+    steps instead of the /apu/measurement and /apu/estimate records; the numbers must be the same
+    bit for bit (frame loss and jitter make invalid channels and uneven times)."""
+    from gateway.config import load_config
+    from gateway.contract import load_database
+    from gateway.evaluation.rmse import Table1Series, rmse_table
+    from gateway.pipeline import CollectingSink, Pipeline
+    from sim.scenario import Scenario, ScenarioRun
+
+    cfg = load_config(None, overrides={"log": {"estimator_every_n": every_n}})
+    sink = CollectingSink(keep_frames=False, topics={"/apu/measurement", "/apu/estimate"})
+    pipe = Pipeline(load_database(), cfg, sink, ts_source="recorded")
+    series = Table1Series(names=("rotor_speed", "egt", "oil_pressure", "fuel_flow", "vibration"),
+                          estimator_every_n=pipe.estimator_every_n)
+    pipe.observers.append(series.add_step)
+    truth = []
+    for kind, item in ScenarioRun(Scenario(duration_s=60.0, seed=9, drop_rate=0.05, jitter_ms=3.0)):
+        if kind == "frame":
+            pipe.on_frame(item)
+        else:
+            truth.append(item)
+            series.add_truth(item)
+    pipe.finish()
+    meas, est = sink.records["/apu/measurement"], sink.records["/apu/estimate"]
+    assert any(r["oil_pressure"] is None for r in meas)          # invalid channels were skipped
+    for t_from in (None, 30.0):
+        want = rmse_table(meas, est, truth, names=series.names, t_from=t_from)
+        got = series.table(t_from)
+        assert repr(got) == repr(want)
+        assert all(v["n"] > 300 and v["ekf"] < v["raw"] for v in got.values())
+    assert len(est) < len(meas) / (every_n - 0.5)                 # estimates logged every n-th step

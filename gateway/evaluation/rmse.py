@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from gateway.contract import MEASURED_NAMES
+
 TABLE1 = ("rotor_speed", "egt", "oil_pressure")
 
 
@@ -62,17 +64,24 @@ def rmse_table(measurements: list[dict], estimates: list[dict], truth: list[dict
     ekf  = sqrt(mean((x_hat_k - x_true(t_k))^2)) over the same vectors' estimates,
     reduction_pct = 100 (1 - ekf / raw).
     """
+    return rmse_from_series({n: _series(measurements, (n,)) for n in names},
+                            {n: _series(estimates, ("state", n)) for n in names},
+                            {n: _series(truth, (n,)) for n in names}, names, t_from)
+
+
+def rmse_from_series(meas: dict, est: dict, truth: dict, names=TABLE1, t_from: float | None = None) -> dict:
+    """rmse_table on per-parameter (t, value) arrays: meas[n], est[n], truth[n]."""
     out = {}
     for n in names:
-        tm, ym = _series(measurements, (n,))
-        te, xe = _series(estimates, ("state", n))
+        tm, ym = meas[n]
+        te, xe = est[n]
         if t_from is not None:
             km, ke = tm >= t_from, te >= t_from
             tm, ym, te, xe = tm[km], ym[km], te[ke], xe[ke]
         common = np.intersect1d(np.round(tm, 6), np.round(te, 6))
         km = np.isin(np.round(tm, 6), common)
         ke = np.isin(np.round(te, 6), common)
-        truth_n = _series(truth, (n,))      # once for both interpolations
+        truth_n = truth[n]                  # once for both interpolations
         tr_m = _interp(truth_n, tm[km])
         tr_e = _interp(truth_n, te[ke])
         em = ym[km] - tr_m
@@ -83,3 +92,56 @@ def rmse_table(measurements: list[dict], estimates: list[dict], truth: list[dict
         out[n] = {"raw": raw, "ekf": ekf, "reduction_pct": 100.0 * (1.0 - ekf / raw) if raw > 0 else float("nan"),
                   "n": int(len(em))}
     return out
+
+
+class Table1Series:
+    """The series rmse_table reads from /apu/measurement, /apu/estimate and the truth records,
+    collected straight from the measurement vectors, diagnosis steps and truth dicts, without the
+    records: a measurement where it is valid, an estimate where it is finite, on every
+    `estimator_every_n`-th step as the pipeline logs them, a truth value where present. Same values,
+    so `table()` equals rmse_table on the records."""
+
+    def __init__(self, names=TABLE1, estimator_every_n: int = 1):
+        self.names = tuple(names)
+        self.every_n = int(estimator_every_n)
+        self._mi = [MEASURED_NAMES.index(n) for n in self.names]
+        self._xi: list[int] | None = None
+        self._state_names = None
+        self._steps = 0
+        self.meas = [([], []) for _ in self.names]
+        self.est = [([], []) for _ in self.names]
+        self.truth = [([], []) for _ in self.names]
+
+    def add_step(self, m, step) -> None:
+        t = m.t
+        y, ok = m.y.tolist(), m.valid.tolist()
+        for (ts, vs), i in zip(self.meas, self._mi):
+            if ok[i]:
+                ts.append(t)
+                vs.append(y[i])
+        self._steps += 1
+        if self._steps % self.every_n:
+            return
+        if step.state_names is not self._state_names:
+            self._state_names = step.state_names
+            self._xi = [list(step.state_names).index(n) for n in self.names]
+        x = step.state.tolist()
+        t = step.t
+        for (ts, vs), i in zip(self.est, self._xi):
+            v = x[i]
+            if v == v and v not in (math.inf, -math.inf):
+                ts.append(t)
+                vs.append(v)
+
+    def add_truth(self, rec: dict) -> None:
+        t = rec["t"]
+        for (ts, vs), n in zip(self.truth, self.names):
+            v = rec.get(n)
+            if v is not None:
+                ts.append(t)
+                vs.append(v)
+
+    def table(self, t_from: float | None = None) -> dict:
+        def arrays(cols):
+            return {n: (np.asarray(ts, float), np.asarray(vs, float)) for n, (ts, vs) in zip(self.names, cols)}
+        return rmse_from_series(arrays(self.meas), arrays(self.est), arrays(self.truth), self.names, t_from)
