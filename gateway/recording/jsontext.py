@@ -107,7 +107,7 @@ class RecordText:
         # /apu/innovation (gated: the list of names, cached per mask)
         self._innov = ('{"t":' + ph + ',"innovation":' + _object(self.measured_names, ph) + ',"normalized":'
                        + _object(self.measured_names, ph) + ',"nis":' + ph + ',"dof":%d,"gated":%s}')
-        self._gated: dict[tuple, str] = {}
+        self._gated: dict[tuple, tuple[list, str]] = {}
         # /apu/posterior
         self._post = ('{"t":' + ph + ',"posterior":' + _object(self.hypotheses, ph) + ',"map":%s,"map_probability":'
                       + ph + "}")
@@ -129,10 +129,13 @@ class RecordText:
             if 0 <= k < len(self._modes):
                 mode = self._modes[k]
         if self.fast:
-            vals = [t]
-            vals += [v if ok else None for v, ok in zip(y, valid)]
-            vals += [v if ok else None for v, ok in zip(u, u_valid)]
-            d = dict(zip(self._meas_keys, vals))
+            if all(valid) and all(u_valid):  # the common case: every channel fresh and valid
+                d = dict(zip(self._meas_keys, [t, *y, *u]))
+            else:
+                vals = [t]
+                vals += [v if ok else None for v, ok in zip(y, valid)]
+                vals += [v if ok else None for v, ok in zip(u, u_valid)]
+                d = dict(zip(self._meas_keys, vals))
             d["mode_name"] = self._mode_names[k] if mode != "null" else None
             d.update(aux)
             return _dumps_fast(d)
@@ -162,19 +165,20 @@ class RecordText:
         key = tuple(gated)
         g = self._gated.get(key)
         if g is None:
-            g = self._gated[key] = dumps([n for n, on in zip(self.measured_names, key) if on]).decode()
+            names = [n for n, on in zip(self.measured_names, key) if on]
+            g = self._gated[key] = (names, dumps(names).decode())  # the names (never changed) and their text
         if self.fast:
             names = self.measured_names
             return _dumps_fast({"t": t, "innovation": dict(zip(names, innovation)),
                                 "normalized": dict(zip(names, normalized)), "nis": nis, "dof": dof,
-                                "gated": [n for n, on in zip(names, key) if on]})
+                                "gated": g[0]})
         vals = [t, *innovation, *normalized, nis]
         if not _all_finite(vals[:-1]):
             vals = finite_or_null(vals[:-1]) + [nis]
         if nis is None or nis - nis != 0.0:
             vals[-1] = NULL
         vals.append(dof)
-        vals.append(g)
+        vals.append(g[1])
         return self._innov % tuple(vals)
 
     def posterior(self, t: float, posterior: list, map_hypothesis: str, map_probability: float) -> str | bytes:
