@@ -114,7 +114,9 @@ class EcuFrameEncoder:
 
     def payload(self, name: str, values: dict[str, float]) -> bytes:
         """The frame's data bytes for physical `values` (every data signal of the message)."""
-        m = self.msgs[name]
+        return bytes(self._payload(self.msgs[name], values))
+
+    def _payload(self, m: _Msg, values: dict[str, float]) -> bytearray:
         word = m.counter << m.counter_shift      # the CRC signal is 0 until the CRC is written
         for sig, start, kind, scale, offset, to_raw, lo, hi, limit in m.fields:
             v = values[sig]
@@ -126,15 +128,16 @@ class EcuFrameEncoder:
             else:
                 raw = to_raw(v)
             if not 0 <= raw < limit:
-                raise ValueError(f"{name}.{sig}: raw value {raw} does not fit the signal")
+                raise ValueError(f"{m.name}.{sig}: raw value {raw} does not fit the signal")
             word |= raw << start
         m.counter = (m.counter + 1) & 0x0F
         data = bytearray(word.to_bytes(m.length, "little"))
         if m.data_id is not None:
             data[0] = profile2_crc(data, m.data_id)
-        return bytes(data)
+        return data
 
     def frame(self, name: str, t: float, values: dict[str, float]) -> can.Message:
         m = self.msgs[name]
+        # a bytearray: can.Message keeps it as its data instead of copying
         return can.Message(timestamp=t, arbitration_id=m.frame_id, is_extended_id=m.is_extended,
-                           data=self.payload(name, values), channel=self.channel)
+                           data=self._payload(m, values), channel=self.channel)

@@ -188,7 +188,11 @@ class ScenarioRun:
             "inlet_temp": n_ticks // per["APU_Ambient"] + 1, "ambient_pressure": n_ticks // per["APU_Ambient"] + 1,
         }
         sensors = SensorBank(apu_type, counts, rs["noise"], sc.noise_scale, spec)
-        rd = sensors.read
+        rd_speed, rd_egt, rd_fuel, rd_oil_p, rd_oil_t, rd_vib, rd_inlet, rd_amb = (
+            sensors.sensors[n].read for n in ("rotor_speed", "egt", "fuel_flow", "oil_pressure", "oil_temp",
+                                              "vibration", "inlet_temp", "ambient_pressure"))
+        frame = enc.frame
+        offsets = {n: m.offset_s for n, m in enc.msgs.items()}
         sub = int(round(TICK_S / sc.plant_dt_s))
         dt = sc.plant_dt_s
         rated = plant.rated_rpm
@@ -216,19 +220,19 @@ class ScenarioRun:
             tt = t0 + t
             for name in due_tab[k % cyc]:
                 if name == "APU_EngineData1":
-                    vals = {"RotorSpeed": rd("rotor_speed", s.s_speed * rated, t), "EGT": rd("egt", s.s_egt, t),
-                            "FuelFlow": rd("fuel_flow", s.s_fuel_flow, t)}
+                    vals = {"RotorSpeed": rd_speed(s.s_speed * rated, t), "EGT": rd_egt(s.s_egt, t),
+                            "FuelFlow": rd_fuel(s.s_fuel_flow, t)}
                 elif name == "APU_EngineData2":
-                    vals = {"OilPressure": rd("oil_pressure", s.s_oil_pressure, t),
-                            "OilTemp": rd("oil_temp", s.s_oil_temp, t), "Vibration": rd("vibration", s.vibration, t)}
+                    vals = {"OilPressure": rd_oil_p(s.s_oil_pressure, t),
+                            "OilTemp": rd_oil_t(s.s_oil_temp, t), "Vibration": rd_vib(s.vibration, t)}
                 elif name == "APU_Control":
                     vals = {"Mode": o.mode, "StarterOn": 1 if o.starter_on else 0, "SpeedSetpoint": o.speed_setpoint_rpm,
                             "FuelCommand": o.fuel_cmd_kgh / fuel_full * 100.0, "GeneratorLoad": o.generator_kw,
                             "BleedDemand": o.bleed_pct}
                 else:
-                    vals = {"InletTemp": rd("inlet_temp", prof.inlet_temp_k, t),
-                            "AmbientPressure": rd("ambient_pressure", prof.ambient_pressure_kpa, t)}
-                msg = enc.frame(name, tt + enc.msgs[name].offset_s, vals)
+                    vals = {"InletTemp": rd_inlet(prof.inlet_temp_k, t),
+                            "AmbientPressure": rd_amb(prof.ambient_pressure_kpa, t)}
+                msg = frame(name, tt + offsets[name], vals)
                 if drop and drop_rng.random() < drop:
                     continue
                 if jitter:
