@@ -110,3 +110,59 @@ def test_baselines_share_the_step_interface(name):
     steps = [b.step(m) for m in _vectors(200, seed=5)]
     assert all(np.isfinite(s.score) for s in steps)
     assert all(s.decision in HYPOTHESES for s in steps)
+
+
+def _load_step_vectors(n, seed, egt_jump_k):
+    """Steady LOAD; at t = 30 s the load steps 60 -> 90 kW and, as at a point never seen before, the
+    unit's EGT mismatch rises by egt_jump_k over 2 s (healthy: it is the operating point's, no fault)."""
+    cfg = load_config()
+    model = ApuModel(ModelParams.from_config(cfg["model"]))
+    rng = np.random.default_rng(seed)
+
+    def u(t):
+        v = _u(t)
+        v[3] = 60.0 if t < 30.0 else 90.0
+        return v
+    x = model.steady_state(u(0))
+    out = []
+    for k in range(n):
+        t = 0.02 * k
+        x[5] = egt_jump_k * min(max((t - 30.0) / 2.0, 0.0), 1.0)
+        x = model.f(x, u(t), 0.02)
+        y = np.round(model.h(x) + rng.normal(0, SIG), 2)
+        out.append(MeasurementVector(t, y, np.ones(5, bool), u(t), np.ones(8, bool)))
+    return out
+
+
+def _fault_score(vectors, **overrides):
+    """(max of 1 - P(healthy), the faults raised) over the run, with [section] key overrides."""
+    cfg = load_config()
+    for dotted, v in overrides.items():
+        sec, key = dotted.split("__")
+        cfg[sec][key] = v
+    d = Diagnoser(cfg)
+    top, raised = 0.0, []
+    for m in vectors:
+        s = d.step(m)
+        top = max(top, 1.0 - float(s.posterior[0]))
+        raised += [e.fault for e in s.events if e.kind == "raised"]
+    return top, raised
+
+
+@pytest.mark.parametrize("jump_k", [25.0, 40.0, 60.0])
+def test_an_operating_point_step_moving_the_egt_mismatch_is_no_fault(jump_k):
+    # soak cycles 1035 and 1104: the reference has to follow the new point's mismatch through the hold
+    vectors = _load_step_vectors(3000, 3, jump_k)
+    top, raised = _fault_score(vectors)
+    assert raised == [] and top < 0.2
+    if jump_k == 25.0:   # the former hold (4 s, reference tau 1 s, no discount) ended short of it
+        _, raised = _fault_score(vectors, signature__transient_hold_s=4.0, classifier__hold_evidence_weight=1.0,
+                                 signature__tau_ref_hold_s=[1.0] * 6)
+        assert raised == ["egt_overtemp"]
+
+
+def test_the_hold_discount_weighs_the_steps_transient_less():
+    vectors = _load_step_vectors(3000, 3, 60.0)
+    discounted, _ = _fault_score(vectors)
+    full, _ = _fault_score(vectors, classifier__hold_evidence_weight=1.0)
+    assert full > 0.2 and discounted < 0.5 * full

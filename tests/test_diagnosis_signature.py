@@ -51,3 +51,59 @@ def test_a_step_outside_the_seen_range_falls_back_to_following():
     sig = _run(_tracker(7.0), 0.0, [(0.0, 20.0), (101.0, 80.0)])
     t = np.arange(len(sig)) * 0.02
     assert np.abs(sig[t > 110.0]).max() < 0.1
+
+
+def _steady(tr, eta_of_t, cmd_of_t, n_s=60.0, load_of_t=lambda t: 30.0, x_extra=None):
+    """Steady LOAD running; fuel_metering follows eta_of_t, FuelCommand cmd_of_t; other health parameters 0
+    unless x_extra(t) gives them."""
+    out = []
+    for k in range(int(n_s / 0.02)):
+        t = k * 0.02
+        x = np.zeros(N_STATE)
+        x[7] = eta_of_t(t)
+        if x_extra is not None:
+            x[5:] += x_extra(t)
+        u = np.array([4.0, 50500.0, cmd_of_t(t), load_of_t(t), 0.0, 0.0, 288.15, 101.325, -1.0])
+        out.append(tr.step(t, 0.02, x, u, 1.0).copy())
+    return np.array(out)
+
+
+def _quantised_tracker(res):
+    return SignatureTracker(SCALE, 30.0, 1.0, 4.0, 500.0, 5.0, 5.0, 0.2, 5.0, 5.0, False, 7.0, 0.9, res)
+
+
+def test_a_fuel_command_crossing_one_quantisation_step_is_no_fuel_signature():
+    # the governor's true command drifts from 51.24 to 51.26 %; the DBC's 0.5 % steps report 51.0 then
+    # 51.5, so eta = W / (w1 cmd_q) - 1 jumps from +0.0047 to -0.0051 with no fault (soak cycle 1237)
+    cmd = lambda t: 51.0 if t < 30.0 else 51.5
+    eta = lambda t: 51.25 / cmd(t) - 1.0
+    quantised = _steady(_quantised_tracker(0.5), eta, cmd)[:, 2]
+    raw = _steady(_quantised_tracker(0.0), eta, cmd)[:, 2]
+    t = np.arange(len(raw)) * 0.02
+    assert raw[(t > 31.0) & (t < 40.0)].min() < -0.4          # without the dead zone: a fuel signature
+    assert np.abs(quantised).max() < 0.01                      # one step's worth is no fault
+
+
+def test_a_fuel_metering_fault_still_shows_past_the_quantisation_dead_zone():
+    # a 4 % metering error (the smallest incipient one) at 51 %: 2 signature units, less 0.49
+    cmd = lambda t: 51.0
+    eta = lambda t: 0.04 * min(max((t - 30.0) / 2.0, 0.0), 1.0)
+    sig = _steady(_quantised_tracker(0.5), eta, cmd)[:, 2]
+    t = np.arange(len(sig)) * 0.02
+    assert sig[(t > 32.2) & (t < 34.0)].min() > 1.3   # (the reference then learns it: P(healthy) = 1 here)
+
+
+def test_a_load_step_leaves_the_speed_scheduled_references_slow():
+    # an oil-pressure fault ramping in during a load step's hold: with the per-component hold time
+    # constants the oil reference keeps following slowly, so the fault is not absorbed by the hold
+    def run(tau_hold):
+        tr = SignatureTracker(SCALE, 30.0, 1.0, 4.0, 500.0, 5.0, 5.0, 0.2, 5.0, 5.0, False, 0.0, 0.9, 0.0,
+                              tau_hold)
+        oil = lambda t: np.array([0.0, -40.0 * min(max((t - 40.0) / 3.0, 0.0), 1.0), 0, 0, 0, 0])
+        return _steady(tr, lambda t: 0.0, lambda t: 50.0, load_of_t=lambda t: 30.0 if t < 40.0 else 60.0,
+                       x_extra=oil)[:, 1]
+    slow = run([1.0, 30.0, 1.0, 30.0, 1.0, 1.0])
+    fast = run([1.0] * 6)
+    k = int(45.0 / 0.02)                               # just after the hold of the step at 40 s
+    assert slow[k] < -1.2                              # -40 kPa / 28 kPa, minus the slow reference's share
+    assert fast[k] > -0.3                              # the hold absorbed it

@@ -1,8 +1,8 @@
 """False alarms over time (issue 7, item 6): healthy cycles with the default configuration raise no fault.
 
 The long soak (>= 10 operating hours, 240 cycles) is bench/bench_reliability.py
-(soak_false_alarms_per_hour); here are a few healthy cycles that pass, and the cycles the soak found
-raising a fault, as strict xfails, so a fix shows up as XPASS.
+(soak_false_alarms_per_hour); here are a few healthy cycles that pass, and the cycles the soak once found
+raising a fault (each fixed by removing its mechanism, see below).
 """
 
 from __future__ import annotations
@@ -35,10 +35,14 @@ def test_the_soak_cycle_that_raised_fuel_flow_anomaly_raises_nothing():
     assert faults == []
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "diagnosis (gateway/diagnosis/*, gateway/data/diagnosis.toml): healthy 150-s cycles of the 10-h soak "
-    "that still raise faults with the default configuration: 1035, 1104 (egt_overtemp, unknown, sensor_fault, "
-    "oil_pressure_drop), 1214, 1237 (fuel_flow_anomaly)"))
+# The cycles the soak found raising a fault before the fixes of their mechanisms:
+# 1035, 1104: load and bleed steps to a point never seen before at high altitude (74 and 73 kPa, 82-87 kW
+#   with 70-99 % bleed; 72 kW with 50 %): the EGT mismatch there is 20-47 K above the one at no load, the
+#   health estimates took seconds to converge to it, the reference's lag during the hold looked like
+#   egt_overtemp and froze it. Fixed by weighing the hold's evidence less (hold_evidence_weight).
+# 1214, 1237: the governor's FuelCommand crossing one 0.5 % step of the DBC's resolution (or two operating
+#   points in different steps): fuel_metering jumps by res / cmd (about 0.01) with no fault. Fixed by the
+#   fuel_metering dead zone of one command step (fuel_command_resolution_pct).
 @pytest.mark.parametrize("seed", [1035, 1104, 1214, 1237])
 def test_the_other_soak_cycles_that_raised_a_fault_raise_nothing(seed):
     faults, _ = _cycle(seed)

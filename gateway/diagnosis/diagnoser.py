@@ -142,7 +142,9 @@ class Diagnoser:
             float(sc["transient_hold_s"]), float(sc["setpoint_step_rpm"]), float(sc["load_step_kw"]),
             float(sc["bleed_step_pct"]), float(sc["freeze_below_healthy"]), float(sc["warmup_s"]),
             float(sc["settle_s"]), bool(sc["carry_over"]), float(sc.get("op_predict_max", 0.0)),
-            float(sc.get("op_learn_p_healthy", 0.9)))
+            float(sc.get("op_learn_p_healthy", 0.9)), float(sc.get("fuel_command_resolution_pct", 0.0)),
+            sc.get("tau_ref_hold_s"))
+        self.hold_evidence_weight = float(cc.get("hold_evidence_weight", 1.0))
         self.catalogue = FaultCatalogue.default()
         self.alarms = AlarmLatch(float(ac["raise_s"]), float(ac["clear_s"]), float(ac["clear_probability"]),
                                  float(ac["advisory_probability"]), self.catalogue)
@@ -229,7 +231,15 @@ class Diagnoser:
         clf = self.classifier
         post_prev_healthy = float(clf.posterior[0])
         sig = self.signature.step(t, dt if dt > 0.0 else 0.0, x, u, post_prev_healthy)
-        if any_stuck:
+        if self.signature.in_hold and self.hold_evidence_weight < 1.0:
+            # operating-point step: the health estimates still converge to the new point and the
+            # mismatch there is not known yet, so the signature weighs less (stuck evidence is kept)
+            w = self.hold_evidence_weight
+            ll = [w * a for a in clf.lik.loglik_list(sig)]
+            if any_stuck:
+                ll[self._sensor_idx] += self.stuck_log_lr
+            post = clf.step_loglik(ll)
+        elif any_stuck:
             extra = self._extra
             extra[self._sensor_idx] = self.stuck_log_lr
             post = clf.step(sig, extra)

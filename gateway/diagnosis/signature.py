@@ -41,6 +41,24 @@ What is done instead:
    theta_ref(before the step) + C (phi_now - phi_before): the mismatch's move is predicted, the
    fault's progress during the hold shows. A step outside what was seen keeps the followed value.
 
+   Load and bleed steps at governed speed (op_predict or not): the reference of each component
+   follows with its own time constant tau_ref_hold_s during such a hold (fast for egt_offset and
+   speed_offset, which the step moves; slow for the speed-scheduled oil_offset and vib_excess and for
+   fuel_metering, a delivered/commanded ratio that it does not), so a fault ramping during the step
+   still shows in those; a hold with a speed set-point change follows with tau_ref_transient_s
+   everywhere. `in_hold` tells the
+   diagnoser that the signature is in such a hold (it weighs the classifier's evidence less there:
+   the health estimates are still converging to the new operating point).
+
+   Fuel command quantisation (fuel_command_resolution_pct = res > 0): FuelCommand arrives in steps of
+   res %, and fuel_metering = W / (w0 + w1 cmd_q) - 1 carries the quantisation error of cmd_q, up to
+   res / (2 cmd) either way, constant while the command sits in one step and jumping by about
+   res / cmd when the governor's command crosses a step. Two operating points, or the two sides of a
+   crossing, differ by up to res / (cmd - res / 2) with no fault, so the fuel_metering signature has that
+   dead zone::
+
+       s_fuel <- sign(s_fuel) max(0, |s_fuel| - res / ((cmd - res / 2) scale_fuel))
+
 3. Data quality is a separate observation: a channel whose raw value repeats exactly for
    stuck_samples steps (the noise of a live sensor makes that improbable) is flagged
    stuck and left out of the update, and gives sensor_fault an extra likelihood.
@@ -52,7 +70,7 @@ import math
 
 import numpy as np
 
-from gateway.estimation.model import HEALTH, HEALTH_NAMES, U_BLEED, U_LOAD, U_MODE, U_SP
+from gateway.estimation.model import HEALTH, HEALTH_NAMES, U_BLEED, U_CMD, U_LOAD, U_MODE, U_SP
 
 SIGNATURE_NAMES: tuple[str, ...] = HEALTH_NAMES
 I_ACCEL = SIGNATURE_NAMES.index("accel_deficit")
@@ -67,7 +85,8 @@ class SignatureTracker:
                  transient_hold_s: float, setpoint_step_rpm: float, load_step_kw: float,
                  bleed_step_pct: float, freeze_below_healthy: float, warmup_s: float = 5.0,
                  settle_s: float = 5.0, carry_over: bool = True, op_predict_max: float = 0.0,
-                 op_learn_p_healthy: float = 0.9):
+                 op_learn_p_healthy: float = 0.9, fuel_command_resolution_pct: float = 0.0,
+                 tau_ref_hold_s=None):
         self.scale = np.asarray(scale, float)
         self.tau_ref_s = tau_ref_s
         self.tau_ref_transient_s = tau_ref_transient_s
@@ -98,6 +117,16 @@ class SignatureTracker:
         self._k = 0
         self._pre: tuple | None = None       # (phi, reference) just before the last step
         self._in_hold = False
+        self.in_hold = False                 # a steady-mode operating-point hold (not the start)
+        # per component, the reference's time constant in a hold whose speed set point did not change
+        # (a load or bleed step at governed speed moves the EGT mismatch and the speed offset, not the
+        # speed-scheduled oil pressure and vibration nor the delivered/commanded fuel ratio)
+        self.tau_ref_hold_s = (np.full(len(SIGNATURE_NAMES), float(tau_ref_transient_s)) if tau_ref_hold_s is None
+                               else np.asarray(tau_ref_hold_s, float))
+        self._hold_speed = False             # the current hold includes a speed set-point change
+        self.fuel_command_resolution_pct = float(fuel_command_resolution_pct)
+        self._i_fuel = SIGNATURE_NAMES.index("fuel_metering")
+        self._fuel_scale = float(self.scale[self._i_fuel])
 
     def step(self, t: float, dt: float, x: np.ndarray, u: np.ndarray, p_healthy: float) -> np.ndarray:
         theta = x[HEALTH]
@@ -108,6 +137,10 @@ class SignatureTracker:
             d_sp, d_load, d_bleed = self._steps
             if (abs(sp - last[0]) > d_sp or abs(load - last[1]) > d_load or abs(bleed - last[2]) > d_bleed
                     or mode != self._mode_last):
+                if t >= self._transient_until:
+                    self._hold_speed = False
+                if abs(sp - last[0]) > d_sp:
+                    self._hold_speed = True
                 if t >= self._transient_until and self.reference is not None:
                     self._carry = theta - self.reference        # the deviation built up before the step
                     if last is not None:
@@ -136,9 +169,12 @@ class SignatureTracker:
         elif p_healthy >= self.freeze_below_healthy:
             if self._in_hold and not self.transient and self.op_predict_max > 0.0:
                 self._predicted_shift(load, bleed)       # hold over: the reference the operating point implies
-            tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
             ref = self.reference
-            ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
+            if self.transient and not self._hold_speed:
+                ref += (theta - ref) * (1.0 - np.exp(-dt / self.tau_ref_hold_s))
+            else:
+                tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
+                ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
         if steady and not self.transient and self.op_predict_max > 0.0 and p_healthy >= self.op_learn_p_healthy \
                 and t - self._t0 >= self.warmup_s and t >= self._settle_until:
             self._k += 1
@@ -147,12 +183,24 @@ class SignatureTracker:
                 self._A += np.outer(phi, phi)
                 self._Bm += np.outer(phi, theta)
                 self._n += 1
-        self._in_hold = steady and self.transient
+        self._in_hold = self.in_hold = steady and self.transient
         self.reference[I_ACCEL] = 0.0
         sig = theta - self.reference
         sig *= self._inv_scale
         if sig[I_ACCEL] < 0.0:
             sig[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
+        res = self.fuel_command_resolution_pct
+        if res > 0.0:
+            cmd = float(u[U_CMD])
+            if cmd > res:
+                # FuelCommand arrives quantised: eta = W / (w0 + w1 cmd_q) - 1 carries the quantisation
+                # error of cmd_q (up to res / (2 cmd) either way), a constant for as long as the command
+                # sits in one step, a jump of res / (cmd - res / 2) when it crosses one (measured from
+                # either side); two operating points differ by up to that much: it is no fault
+                dz = res / ((cmd - 0.5 * res) * self._fuel_scale)
+                i = self._i_fuel
+                v = float(sig[i])
+                sig[i] = v - dz if v > dz else (v + dz if v < -dz else 0.0)
         self.signature = sig
         return sig
 
