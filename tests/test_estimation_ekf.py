@@ -191,3 +191,23 @@ def test_fast_path_f_and_jacobian_equal_the_readable_ones():
         np.testing.assert_allclose(model.f_and_jacobian(F, x, _profile(12.0), dt), model.f(x, _profile(12.0), dt),
                                    rtol=1e-13, atol=1e-9)
         np.testing.assert_allclose(F, model.jacobian_f(x, _profile(12.0), dt), rtol=1e-13, atol=1e-15)
+
+
+def test_a_stepped_filter_copies_and_pickles_and_carries_on_identically():
+    """deepcopy (the reliability tests copy a warmed-up pipeline) and pickle (worker processes)
+    of an EKF that has stepped: the copies continue with the same numbers as the original."""
+    import copy
+    import pickle
+    ekf = build_ekf(load_config())
+    u = _profile(12.0)
+    ekf.x = ekf.model.steady_state(u)
+    ekf.t = 0.0
+    ekf.step(0.02, ekf.model.h(ekf.x), np.ones(5, bool), u)
+    twins = [copy.deepcopy(ekf), pickle.loads(pickle.dumps(ekf))]
+    for k in range(2, 30):
+        for f in [ekf] + twins:
+            f.step(0.02 * k, f.model.h(f.x) + [50.0, 2.0, 1.0, 0.1, 0.01], np.ones(5, bool), u)
+    for f in twins:
+        np.testing.assert_array_equal(f.x, ekf.x)
+        np.testing.assert_array_equal(f.P, ekf.P)
+        assert f.F is not ekf.F and not np.shares_memory(f.F, ekf.F)

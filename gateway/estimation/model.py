@@ -151,6 +151,13 @@ class ApuModel:
         self._jac_array = None                 # the F array f_and_jacobian last wrote, and a view of it
         self._jac_view = None
 
+    def __getstate__(self) -> dict:
+        """Copies and pickles leave out f_and_jacobian's memoryview (it cannot be pickled; it is
+        made again on the next call, for whatever F that call is given)."""
+        state = self.__dict__.copy()
+        state["_jac_array"] = state["_jac_view"] = None
+        return state
+
     def speed_target(self, u: np.ndarray) -> tuple[float, bool]:
         """(N target, whether the start curve applies): the start curve while starting, else N_sp."""
         curve = self._curve
