@@ -114,7 +114,7 @@ class Table1Series:
 
     def add_step(self, m, step) -> None:
         t = m.t
-        y, ok = m.y.tolist(), m.valid.tolist()
+        y, ok = np.asarray(m.y, float).tolist(), np.asarray(m.valid).tolist()
         for (ts, vs), i in zip(self.meas, self._mi):
             if ok[i]:
                 ts.append(t)
@@ -125,7 +125,7 @@ class Table1Series:
         if step.state_names is not self._state_names:
             self._state_names = step.state_names
             self._xi = [list(step.state_names).index(n) for n in self.names]
-        x = step.state.tolist()
+        x = np.asarray(step.state, float).tolist()
         t = step.t
         for (ts, vs), i in zip(self.est, self._xi):
             v = x[i]
