@@ -124,14 +124,19 @@ class SignatureTracker:
         self.tau_ref_hold_s = (np.full(len(SIGNATURE_NAMES), float(tau_ref_transient_s)) if tau_ref_hold_s is None
                                else np.asarray(tau_ref_hold_s, float))
         self._hold_speed = False             # the current hold includes a speed set-point change
+        self._hold_dt = -1.0
+        self._dz_cmd = -1.0                  # the command the fuel dead zone self._dz was computed for
+        self._dz = 0.0
+        self._hold_gain = np.zeros(len(SIGNATURE_NAMES))
         self.fuel_command_resolution_pct = float(fuel_command_resolution_pct)
         self._i_fuel = SIGNATURE_NAMES.index("fuel_metering")
         self._fuel_scale = float(self.scale[self._i_fuel])
 
     def step(self, t: float, dt: float, x: np.ndarray, u: np.ndarray, p_healthy: float) -> np.ndarray:
         theta = x[HEALTH]
-        mode = u[U_MODE]
-        sp, load, bleed = float(u[U_SP]), float(u[U_LOAD]), float(u[U_BLEED])
+        ul = u.tolist()                        # plain floats: cheaper than numpy scalars here
+        mode = ul[U_MODE]
+        sp, load, bleed = ul[U_SP], ul[U_LOAD], ul[U_BLEED]
         last = self._u_last
         if last is not None:
             d_sp, d_load, d_bleed = self._steps
@@ -171,7 +176,10 @@ class SignatureTracker:
                 self._predicted_shift(load, bleed)       # hold over: the reference the operating point implies
             ref = self.reference
             if self.transient and not self._hold_speed:
-                ref += (theta - ref) * (1.0 - np.exp(-dt / self.tau_ref_hold_s))
+                if dt != self._hold_dt:                  # the gains for this dt (nearly always the last one)
+                    self._hold_dt = dt
+                    self._hold_gain = 1.0 - np.exp(-dt / self.tau_ref_hold_s)
+                ref += (theta - ref) * self._hold_gain
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
                 ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
@@ -191,16 +199,24 @@ class SignatureTracker:
             sig[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
         res = self.fuel_command_resolution_pct
         if res > 0.0:
-            cmd = float(u[U_CMD])
+            cmd = ul[U_CMD]
             if cmd > res:
                 # FuelCommand arrives quantised: eta = W / (w0 + w1 cmd_q) - 1 carries the quantisation
                 # error of cmd_q (up to res / (2 cmd) either way), a constant for as long as the command
                 # sits in one step, a jump of res / (cmd - res / 2) when it crosses one (measured from
                 # either side); two operating points differ by up to that much: it is no fault
-                dz = res / ((cmd - 0.5 * res) * self._fuel_scale)
+                if cmd != self._dz_cmd:
+                    self._dz_cmd = cmd
+                    self._dz = res / ((cmd - 0.5 * res) * self._fuel_scale)
+                dz = self._dz
                 i = self._i_fuel
-                v = float(sig[i])
-                sig[i] = v - dz if v > dz else (v + dz if v < -dz else 0.0)
+                v = sig.item(i)
+                if v > dz:
+                    sig[i] = v - dz
+                elif v < -dz:
+                    sig[i] = v + dz
+                else:
+                    sig[i] = 0.0
         self.signature = sig
         return sig
 
