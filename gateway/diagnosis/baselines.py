@@ -114,14 +114,21 @@ class LiteralBayesBaseline:
         self.posterior = self.diag.classifier.prior.copy()
 
     def step_with(self, m: MeasurementVector, d) -> BaselineStep:
-        post = self.update(d.signature)
+        """From the method's own step of the same configuration: its signature's log-likelihoods
+        (the same mixture's numbers) when the step carries them, else the signature itself."""
+        ll = getattr(d, "signature_loglik", None)
+        post = self.update(d.signature) if ll is None else self.update_loglik(ll)
         score = 1.0 - float(post[0])
         decision = HYPOTHESES[1 + int(np.argmax(post[1:]))] if score >= self.beta else "healthy"
         return BaselineStep(m.t, score, decision, post)     # never written in place: no copy
 
     def update(self, s: np.ndarray) -> np.ndarray:
         """pi_k = p(s_k | F) pi_{k-1} / sum(...) in plain probabilities (a new array each step)."""
-        like = np.exp(self.diag.classifier.lik.loglik(s))
+        return self.update_loglik(self.diag.classifier.lik.loglik_list(s))
+
+    def update_loglik(self, ll: list) -> np.ndarray:
+        """The same from log p(s_k | F_i) (a list per hypothesis)."""
+        like = np.exp(np.array(ll))
         p = like * self.posterior
         total = float(p.sum())
         self.posterior = p / total if total > 0 and math.isfinite(total) else self.posterior

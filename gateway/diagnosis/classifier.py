@@ -159,7 +159,7 @@ class RecursiveClassifier:
         pi_k = w ⊙ pred / sum(w ⊙ pred), w = exp(kappa (ll - max ll)), pred = max(M^T pi_{k-1}, floor):
         the log domain's shift by the largest log-likelihood, so no likelihood under- or overflows.
         """
-        return self._forward(np.asarray(ll, float).tolist())
+        return self._forward(ll if type(ll) is list else np.asarray(ll, float).tolist())
 
     def _forward(self, ll: list) -> np.ndarray:
         """step_loglik on a list (8 hypotheses: plain Python but the one product M^T pi)."""

@@ -48,6 +48,7 @@ class DiagnosisStep:
     events: list = field(default_factory=list)
     signature: np.ndarray | None = None
     stuck: np.ndarray | None = None
+    signature_loglik: list | None = None   # log p(signature | F_i) per hypothesis, before any weighting
 
 
 def build_likelihood(cc: dict, d: int = len(SIGNATURE_NAMES)) -> GaussianMixtureLikelihood:
@@ -231,20 +232,17 @@ class Diagnoser:
         clf = self.classifier
         post_prev_healthy = float(clf.posterior[0])
         sig = self.signature.step(t, dt if dt > 0.0 else 0.0, x, u, post_prev_healthy)
+        sig_ll = clf.lik.loglik_list(sig)                # log p(s_k | F_i): the signature's evidence
+        ll = sig_ll
         if self.signature.in_hold and self.hold_evidence_weight < 1.0:
             # operating-point step: the health estimates still converge to the new point and the
             # mismatch there is not known yet, so the signature weighs less (stuck evidence is kept)
             w = self.hold_evidence_weight
-            ll = [w * a for a in clf.lik.loglik_list(sig)]
-            if any_stuck:
-                ll[self._sensor_idx] += self.stuck_log_lr
-            post = clf.step_loglik(ll)
-        elif any_stuck:
-            extra = self._extra
-            extra[self._sensor_idx] = self.stuck_log_lr
-            post = clf.step(sig, extra)
-        else:
-            post = clf.step(sig)
+            ll = [w * a for a in sig_ll]
+        if any_stuck:
+            ll = list(ll)
+            ll[self._sensor_idx] += self.stuck_log_lr
+        post = clf.step_loglik(ll)
         post_l = post.tolist()
         if self.rule == "threshold":
             k = clf.decide_threshold(self.beta)
@@ -263,6 +261,7 @@ class Diagnoser:
             gated=ekf.gated, posterior=post.copy(), map_hypothesis=HYPOTHESES[kmap],
             map_probability=pmap, decision=decision, alarms=self.alarms.alarms,
             health_state=self.alarms.health_state, events=events, signature=sig.copy(), stuck=np.array(stuck_l),
+            signature_loglik=sig_ll,
         )
 
 
