@@ -18,12 +18,30 @@ def test_every_subcommand_is_registered_and_loads():
         assert "unavailable" not in (sub.choices[name].description or ""), sub.choices[name].description
 
 
+# the options the issues name for each command: the help must document every one of them
+DOCUMENTED_OPTIONS = {
+    "run": ["-i", "-c", "-b", "--fd", "--config", "--log", "--listen-only"],
+    "replay": ["--log", "--realtime"],
+    "report": ["--out"],
+    "monitor": ["-i", "-c"],
+    "evaluate": ["--cycles", "--faulty", "--seed", "--beta", "--mismatch", "--noise-scale", "--drop-rate",
+                 "--jitter-ms", "--jobs", "--out", "--json"],
+    "sim": ["--cycles", "--degrade"],
+}
+
+
 @pytest.mark.parametrize("cmd", [[]] + [[c] for c in COMMANDS])
-def test_help_exits_zero_and_says_something(cmd):
+def test_help_exits_zero_and_documents_the_options(cmd):
     r = subprocess.run([sys.executable, "-m", "gateway", *cmd, "--help"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "usage: apugw" in r.stdout
-    assert len(r.stdout.splitlines()) >= 4
+    if not cmd:
+        for name in COMMANDS:                      # the top-level help lists every subcommand
+            assert name in r.stdout, name
+        return
+    words = set(r.stdout.replace(",", " ").replace("[", " ").replace("]", " ").split())
+    missing = [o for o in DOCUMENTED_OPTIONS.get(cmd[0], []) if o not in words]
+    assert not missing, f"apugw {cmd[0]} --help does not document {missing}"
 
 
 def test_unknown_interface_is_exit_2(capsys):
