@@ -7,8 +7,6 @@ import errno
 import json
 import math
 import os
-import subprocess
-import uuid
 from pathlib import Path
 
 import can
@@ -277,17 +275,6 @@ def test_non_finite_timestamp_uses_host_time(tmp_path):
     assert math.isfinite(m.timestamp) and m.timestamp > 1e9
     obj = next(iter_json(tmp_path / "n.mcap", "/can/frames"))
     assert obj["ts_src"] == "host"
-
-
-@pytest.fixture
-def tiny_disk(tmp_path):
-    mnt = tmp_path / f"tiny-{uuid.uuid4().hex[:6]}"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def _fill_until_error(log: McapLog, n: int = 20000) -> int:

@@ -19,7 +19,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 import uuid
@@ -34,7 +33,7 @@ from gateway.pipeline import Pipeline
 from gateway.recording import McapLog
 from gateway.recording.reader import iter_frames, iter_json, summary
 from gateway.runtime.live import StopFlag, run_live
-from test_reliability_helpers import CFG, DB, ECU_IDS, engine_faults, healthy_frames, steady_frames
+from test_reliability_helpers import CFG, DB, engine_faults, steady_frames
 
 REPO = Path(__file__).resolve().parent.parent
 HS = DB.get_message_by_name("GW_HealthStatus")
@@ -100,14 +99,12 @@ def _gateway(channel: str, log: McapLog | None, *, factory=None, **kw):
     return p, stop, th, res
 
 
-def test_silent_ecu_is_comm_fault_then_normal_again(tmp_path, virtual_channel):
-    frames = steady_frames(4.5, seed=5)
-    listener = can.Bus(interface="virtual", channel=virtual_channel)
-    log = McapLog(tmp_path / "live.mcap")
-    p, stop, th, res = _gateway(virtual_channel, log)
+def _run_with(channel: str, log: McapLog, sender: "Sender", **gateway_kw):
+    """The live gateway on `channel` while `sender` plays its traffic, then stopped and its log
+    closed: (pipeline, run_live's result)."""
+    p, stop, th, res = _gateway(channel, log, **gateway_kw)
     th.start()
     time.sleep(0.2)
-    sender = Sender(virtual_channel, frames, silent=(1.5, 2.7))     # the ECU says nothing for 1.2 s
     sender.start()
     sender.join(15)
     time.sleep(0.3)
@@ -115,6 +112,15 @@ def test_silent_ecu_is_comm_fault_then_normal_again(tmp_path, virtual_channel):
     th.join(10)
     assert not th.is_alive()
     log.close()
+    return p, res["result"]
+
+
+def test_silent_ecu_is_comm_fault_then_normal_again(tmp_path, virtual_channel):
+    frames = steady_frames(4.5, seed=5)
+    listener = can.Bus(interface="virtual", channel=virtual_channel)
+    log = McapLog(tmp_path / "live.mcap")
+    sender = Sender(virtual_channel, frames, silent=(1.5, 2.7))     # the ECU says nothing for 1.2 s
+    p, result = _run_with(virtual_channel, log, sender)
     seen = _drain(listener)
     listener.shutdown()
 
@@ -133,7 +139,7 @@ def test_silent_ecu_is_comm_fault_then_normal_again(tmp_path, virtual_channel):
     assert events.count("comm_fault") >= 1 and events[-1] == "comm_ok"
     # every frame the gateway received is in the log
     rx = [m for m, d in iter_frames(tmp_path / "live.mcap") if d == "rx"]
-    assert len(rx) == sender.sent == res["result"].frames
+    assert len(rx) == sender.sent == result.frames
 
 
 class FlakyBus(can.BusABC):
@@ -177,39 +183,19 @@ def test_bus_failure_is_logged_as_a_gap_and_the_gateway_reconnects(tmp_path, vir
         return FlakyBus(virtual_channel, fail_after=None)
 
     log = McapLog(tmp_path / "gap.mcap")
-    p, stop, th, res = _gateway(virtual_channel, log, factory=factory, max_backoff_s=0.4)
-    th.start()
-    time.sleep(0.2)
     sender = Sender(virtual_channel, frames)
-    sender.start()
-    sender.join(15)
-    time.sleep(0.3)
-    stop.stop = True
-    th.join(10)
-    log.close()
-    assert not th.is_alive()
+    p, result = _run_with(virtual_channel, log, sender, factory=factory, max_backoff_s=0.4)
     ev = list(iter_json(tmp_path / "gap.mcap", "/gateway/events"))
     kinds = [e["kind"] for e in ev]
     assert "bus_error" in kinds and "bus_reopen_failed" in kinds and "bus_gap" in kinds, kinds
     gap = next(e for e in ev if e["kind"] == "bus_gap")
     assert "bus back after" in gap["text"]
-    assert res["result"].reconnects == 1
+    assert result.reconnects == 1
     health = [h["health_state"] for h in iter_json(tmp_path / "gap.mcap", "/apu/health")]
     assert "COMM_FAULT" in health[1:] and health[-1] == "NORMAL", health
     # frames after the reconnect were processed
     assert p.stats.frames_rx > 150 + 100
     assert kinds.index("bus_gap") < len(kinds) - 1 and kinds[-1] == "comm_ok"
-
-
-@pytest.fixture
-def tiny_disk(tmp_path):
-    mnt = tmp_path / f"tiny-{uuid.uuid4().hex[:6]}"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_a_log_that_fails_mid_run_does_not_stop_the_gateway_transmitting(tiny_disk, virtual_channel):
@@ -222,17 +208,8 @@ def test_a_log_that_fails_mid_run_does_not_stop_the_gateway_transmitting(tiny_di
     traffic = sorted(frames + noise, key=lambda m: m.timestamp)
     listener = can.Bus(interface="virtual", channel=virtual_channel)
     log = McapLog(tiny_disk / "full.mcap")
-    p, stop, th, res = _gateway(virtual_channel, log)
-    th.start()
-    time.sleep(0.2)
     sender = Sender(virtual_channel, traffic)
-    sender.start()
-    sender.join(15)
-    time.sleep(0.3)
-    stop.stop = True
-    th.join(10)
-    assert not th.is_alive()
-    log.close()
+    p, result = _run_with(virtual_channel, log, sender)
     seen = _drain(listener)
     listener.shutdown()
     assert log.failed and "No space left" in log.error

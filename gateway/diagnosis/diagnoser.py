@@ -168,7 +168,6 @@ class Diagnoser:
         self._repeat = [0] * 5
         self._last_valid_t: list = [None] * 5
         self._t_prev: float | None = None
-        self._extra = np.zeros(len(HYPOTHESES))
         self._sensor_idx = H_INDEX["sensor_fault"]
 
     def set_comm_ok(self, ok: bool, t: float) -> None:

@@ -121,13 +121,13 @@ class Ekf:
         self.P_pred = J[:n, :n]
 
     def _channel_set(self, used: tuple) -> tuple:
-        """Constants of one set of accepted channels: (idx, its columns in J and L, the index of S_a in J,
-        R_a's diagonal)."""
+        """Constants of one set of accepted channels: (their indices as a list, their columns in J and
+        L, the index of S_a in J, R_a's diagonal)."""
         c = self._sets.get(used)
         if c is None:
             idx = np.flatnonzero(used)
             cols = N_STATE + idx
-            c = (idx, cols, np.ix_(cols, cols), self.r_var[idx].tolist())
+            c = (idx.tolist(), cols, np.ix_(cols, cols), self.r_var[idx].tolist())
             self._sets[used] = c
         return c
 
@@ -209,7 +209,7 @@ class Ekf:
         if idx is None:
             nis = sum([r * (a - b) / v for r, a, b, v in zip(r_used, yl, post, r_var_a)])
         else:
-            nis = sum([r * (yl[i] - post[i]) / v for r, i, v in zip(r_used, idx.tolist(), r_var_a)])
+            nis = sum([r * (yl[i] - post[i]) / v for r, i, v in zip(r_used, idx, r_var_a)])
         self.nis = nis
 
     # by-products of the last update as arrays (built on demand: the hot path keeps lists)

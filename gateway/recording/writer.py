@@ -424,17 +424,25 @@ class McapLog:
         s = self._suffix[(direction, ts_source)] = ',"dir":"%s","ts_src":"%s"}' % (direction, ts_source)
         return s
 
-    def json(self, topic: str, t: float, obj: Mapping[str, Any]) -> None:
-        """Record `obj` on `topic` at log time t (s). NaN/inf values are written as null."""
+    def _json_channel(self, topic: str) -> int | None:
+        """The channel id for a JSON record on `topic`, or None when the record cannot be written
+        (the log is closed, or failed or its channel did: counted in log_errors)."""
         if self.closed or self._failed:
             if not self.closed:
                 self.log_errors += 1
-            return
+            return None
         cid = self._channels.get(topic)
         if cid is None:
             raise ValueError(f"{topic}: no such channel (call add_channel(topic, schema) first)")
         if cid < 0:
             self.log_errors += 1
+            return None
+        return cid
+
+    def json(self, topic: str, t: float, obj: Mapping[str, Any]) -> None:
+        """Record `obj` on `topic` at log time t (s). NaN/inf values are written as null."""
+        cid = self._json_channel(topic)
+        if cid is None:
             return
         if "t" not in obj:
             obj = {"t": t, **obj}
@@ -446,15 +454,8 @@ class McapLog:
 
     def json_text(self, topic: str, t: float, text: str | bytes) -> None:
         """Record a message already serialised as JSON (str, or UTF-8 bytes), an object with "t" first."""
-        if self.closed or self._failed:
-            if not self.closed:
-                self.log_errors += 1
-            return
-        cid = self._channels.get(topic)
+        cid = self._json_channel(topic)
         if cid is None:
-            raise ValueError(f"{topic}: no such channel (call add_channel(topic, schema) first)")
-        if cid < 0:
-            self.log_errors += 1
             return
         self._write(cid, t, text if type(text) is bytes else text.encode())
 

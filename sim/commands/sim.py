@@ -126,26 +126,10 @@ class SimCommand:
                         scatter=args.scatter, mismatch=args.mismatch, noise_scale=args.noise_scale,
                         apu_type=args.apu_type)
         plan = degradation_plan(d)
-        from gateway.recording import McapLog
-        from gateway.recording import schemas
-        dbc = args.dbc or default_dbc_path()
         for (sc, extra), path in zip(plan.cycles, paths):
             path.parent.mkdir(parents=True, exist_ok=True)
-            run = ScenarioRun(sc, args.dbc)
-            with McapLog(path, dbc_path=dbc, metadata={"scenario": scenario_dict(run.scenario)}) as log:
-                log.add_channel("/sim/truth", schemas.sim_truth())
-                log.add_channel("/sim/labels", schemas.sim_labels())
-                for kind, obj in run:
-                    if kind == "frame":
-                        log.frame(obj, direction="rx", ts_source="recorded")
-                    else:
-                        log.json("/sim/truth", obj["t"], obj)
-                labels = dict(run.labels)
-                labels.update(extra)
-                log.json("/sim/labels", labels["t"], labels)
-                if log.failed:
-                    print(f"apugw sim: error: {path}: {log.error}", file=sys.stderr)
-                    return 1
+            if _record_mcap(ScenarioRun(sc, args.dbc), path, args.dbc, extra) is None:
+                return 1
         print(f"apugw sim: {args.cycles} cycles of unit seed {args.seed}, {args.degrade} +{args.rate:g}/cycle, "
               f"limit reached at cycle {plan.life_cycles:.1f} (magnitude {plan.limit_magnitude:.4g}) -> "
               f"{paths[0].parent}", file=sys.stderr)
@@ -161,22 +145,9 @@ class SimCommand:
         run = ScenarioRun(sc, args.dbc)
         n = 0
         if suffix == ".mcap":
-            from gateway.recording import McapLog
-            from gateway.recording import schemas
-            dbc = args.dbc or default_dbc_path()
-            with McapLog(out, dbc_path=dbc, metadata={"scenario": scenario_dict(run.scenario)}) as log:
-                log.add_channel("/sim/truth", schemas.sim_truth())
-                log.add_channel("/sim/labels", schemas.sim_labels())
-                for kind, obj in run:
-                    if kind == "frame":
-                        log.frame(obj, direction="rx", ts_source="recorded")
-                        n += 1
-                    else:
-                        log.json("/sim/truth", obj["t"], obj)
-                log.json("/sim/labels", run.labels["t"], run.labels)
-                if log.failed:
-                    print(f"apugw sim: error: {out}: {log.error}", file=sys.stderr)
-                    return 1
+            n = _record_mcap(run, out, args.dbc)
+            if n is None:
+                return 1
         else:
             import can
             try:
@@ -227,3 +198,28 @@ class SimCommand:
             bus.shutdown()
         print(f"apugw sim: sent {int(n)} frames, worst lateness {late_max * 1000:.2f} ms", file=sys.stderr)
         return 0
+
+
+def _record_mcap(run, path: Path, dbc: str | None, extra_labels: dict | None = None) -> int | None:
+    """One scenario into an MCAP file: its frames (rx, recorded time), /sim/truth and /sim/labels
+    (with `extra_labels` merged in). The number of frames, or None when the log failed (said on stderr)."""
+    from gateway.recording import McapLog
+    from gateway.recording import schemas
+    n = 0
+    with McapLog(path, dbc_path=dbc or default_dbc_path(),
+                 metadata={"scenario": scenario_dict(run.scenario)}) as log:
+        log.add_channel("/sim/truth", schemas.sim_truth())
+        log.add_channel("/sim/labels", schemas.sim_labels())
+        for kind, obj in run:
+            if kind == "frame":
+                log.frame(obj, direction="rx", ts_source="recorded")
+                n += 1
+            else:
+                log.json("/sim/truth", obj["t"], obj)
+        labels = dict(run.labels)
+        labels.update(extra_labels or {})
+        log.json("/sim/labels", labels["t"], labels)
+        if log.failed:
+            print(f"apugw sim: error: {path}: {log.error}", file=sys.stderr)
+            return None
+    return n
