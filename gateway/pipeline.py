@@ -316,12 +316,8 @@ class Pipeline:
                 ok = False
                 break
         if ok:
-            repeats = self.counters.repeats
-            limit = self.stuck_limit
-            for n in self._ecu_list:
-                if repeats.get(n, 0) >= limit:
-                    ok = False
-                    break
+            stuck, limit = self.counters.stuck, self.stuck_limit
+            ok = not any([stuck(n, limit) for n in self._ecu_list])
         if ok != self.comm_ok:
             self.comm_ok = ok
             self.diagnoser.set_comm_ok(ok, t)

@@ -110,8 +110,8 @@ def _baseline_score(out) -> tuple[float, str | None, bool]:
 
 def baseline_stepper(bl):
     """(m, diagnosis step) -> the baseline's step: a baseline that can reuse the method's own step
-    (same signature) does, the rest filter the measurement themselves. (Literal Bayes does not take
-    the method classifier's log-likelihoods: the Diagnoser may weigh or add to them.)"""
+    (literal Bayes: the step's signature log-likelihoods, before the Diagnoser weighs or adds to
+    them), the rest filter the measurement themselves."""
     if hasattr(bl, "step_with"):
         return bl.step_with
     return lambda m, step: bl.step(m)

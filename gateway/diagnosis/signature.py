@@ -24,14 +24,14 @@ What is done instead:
    theta_ref = theta; for transient_hold_s after a set-point/load/bleed step or a change
    between steady modes theta_ref = theta - c, with c = theta - theta_ref just before the
    step (the mismatch moves with the operating point, the deviation a fault had built up
-   is carried across; with carry_over = false the reference follows with tau_ref_transient_s) (the mismatch moves there, and the reference follows it quickly) and
+   is carried across; with carry_over = false the reference follows with tau_ref_transient_s) and
    tau = tau_ref_s (tens of seconds) in steady operation; the reference is frozen while
    the healthy posterior is below freeze_below_healthy (a fault being detected is never
    learned as normal). A fault that starts mid-run is a change over a ramp of seconds:
    fast against tau_ref_s, so it shows in s_k at full size and stays there.
    For the first warmup_s after the first measurement the reference is theta itself (the
-   filter converges from its first sample there). accel_deficit has reference 0 (it is only estimated during the start, where a hung
-   start is the fault itself).
+   filter converges from its first sample there). accel_deficit has reference 0 (it is only
+   estimated during the start, where a hung start is the fault itself).
 
    Operating-point model (op_predict_max > 0): following the health estimates through a hold
    absorbs whatever a fault's ramp added during it. So over steady, healthy samples outside the
@@ -46,9 +46,9 @@ What is done instead:
    speed_offset, which the step moves; slow for the speed-scheduled oil_offset and vib_excess and for
    fuel_metering, a delivered/commanded ratio that it does not), so a fault ramping during the step
    still shows in those; a hold with a speed set-point change follows with tau_ref_transient_s
-   everywhere. `in_hold` tells the
-   diagnoser that the signature is in such a hold (it weighs the classifier's evidence less there:
-   the health estimates are still converging to the new operating point).
+   everywhere. `in_hold` tells the diagnoser that the signature is in such a hold (it weighs the
+   classifier's evidence less there: the health estimates are still converging to the new
+   operating point).
 
    Fuel command quantisation (fuel_command_resolution_pct = res > 0): FuelCommand arrives in steps of
    res %, and fuel_metering = W / (w0 + w1 cmd_q) - 1 carries the quantisation error of cmd_q, up to
@@ -116,7 +116,6 @@ class SignatureTracker:
         self._n = 0
         self._k = 0
         self._pre: tuple | None = None       # (phi, reference) just before the last step
-        self._in_hold = False
         self.in_hold = False                 # a steady-mode operating-point hold (not the start)
         # per component, the reference's time constant in a hold whose speed set point did not change
         # (a load or bleed step at governed speed moves the EGT mismatch and the speed offset, not the
@@ -172,7 +171,7 @@ class SignatureTracker:
             # less the deviation accumulated before the step (a fault's progress survives it)
             self.reference[:] = theta - self._carry
         elif p_healthy >= self.freeze_below_healthy:
-            if self._in_hold and not self.transient and self.op_predict_max > 0.0:
+            if self.in_hold and not self.transient and self.op_predict_max > 0.0:
                 self._predicted_shift(load, bleed)       # hold over: the reference the operating point implies
             ref = self.reference
             if self.transient and not self._hold_speed:
@@ -191,7 +190,7 @@ class SignatureTracker:
                 self._A += np.outer(phi, phi)
                 self._Bm += np.outer(phi, theta)
                 self._n += 1
-        self._in_hold = self.in_hold = steady and self.transient
+        self.in_hold = steady and self.transient
         self.reference[I_ACCEL] = 0.0
         sig = theta - self.reference
         sig *= self._inv_scale

@@ -14,33 +14,15 @@ TABLE1 = ("rotor_speed", "egt", "oil_pressure")
 def _series(records: list[dict], key_path: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     """(t, value) of the records where the value at key_path is present (not None)."""
     t, v = [], []
-    ta, va = t.append, v.append
-    if len(key_path) == 1:                  # one lookup per record (the per-cycle hot cases)
-        k = key_path[0]
-        for r in records:
-            x = r.get(k)
-            if x is not None:
-                ta(r["t"])
-                va(x)
-    elif len(key_path) == 2:
-        k, k2 = key_path
-        for r in records:
-            d = r.get(k)
-            if isinstance(d, dict):
-                x = d.get(k2)
-                if x is not None:
-                    ta(r["t"])
-                    va(x)
-    else:
-        for r in records:
-            x = r
-            for k in key_path:
-                x = x.get(k) if isinstance(x, dict) else None
-                if x is None:
-                    break
-            if x is not None:
-                ta(r["t"])
-                va(x)
+    for r in records:
+        x = r
+        for k in key_path:
+            x = x.get(k) if isinstance(x, dict) else None
+            if x is None:
+                break
+        if x is not None:
+            t.append(r["t"])
+            v.append(x)
     return np.asarray(t, float), np.asarray(v, float)
 
 
