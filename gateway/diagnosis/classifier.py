@@ -32,6 +32,7 @@ when i is true).
 from __future__ import annotations
 
 import math
+import operator
 
 import numpy as np
 
@@ -68,14 +69,22 @@ class GaussianMixtureLikelihood:
         self.Linv = np.linalg.inv(L)                           # (C, d, d): z = Linv (s - mu)
         logdet = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
         self.const = np.log(self.weights) - 0.5 * logdet - 0.5 * d * LOG_2PI   # (C,)
-        # hot path: z for all components in one product, z = A s - b, A = stacked Linv, b = Linv mu;
-        # g = const - 1/2 |z_c|^2 per component as one product with a block-summing matrix. One more
-        # row (A 0, b -1) makes z's last entry 1, so the same product adds const: g = (z * z) B
-        self._A = np.vstack([self.Linv.reshape(C * d, d), np.zeros((1, d))])
-        self._b = np.concatenate([np.einsum("cij,cj->ci", self.Linv, self.means).reshape(C * d), [-1.0]])
-        self._Bsum = np.vstack([np.kron(np.eye(C), np.full((d, 1), -0.5)), self.const[None, :]])   # (C d + 1, C)
+        # hot path: every component's log density as one quadratic form in s1 = [s, 1]:
+        #   log w_c + log N(s; mu_c, Sigma_c) = s1^T W_c s1,  Lam_c = Sigma_c^-1,
+        #   W_c = [[-Lam_c / 2, Lam_c mu_c / 2], [mu_c^T Lam_c / 2, const_c - mu_c^T Lam_c mu_c / 2]]
+        # computed for all c at once as s1^T (s1^T W) with W stacked (d+1, (d+1) C): two products
+        Lam = np.linalg.inv(self.covs)
+        W = np.zeros((d + 1, d + 1, C))
+        for c in range(C):
+            lm = Lam[c] @ self.means[c]
+            W[:d, :d, c] = -0.5 * Lam[c]
+            W[:d, d, c] = W[d, :d, c] = 0.5 * lm
+            W[d, d, c] = self.const[c] - 0.5 * self.means[c] @ lm
+        self._W = W.reshape(d + 1, (d + 1) * C)
+        self._s1 = np.ones(d + 1)
         self._starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self._first = [int(a) for a in self._starts]                          # a hypothesis' 1st component
+        self._pick_first = operator.itemgetter(*self._first) if n_hyp > 1 else (lambda g: (g[self._first[0]],))
         self._multi = [(h, int(a), int(a + k)) for h, (a, k) in enumerate(zip(self._starts, counts)) if k > 1]
         self._C = C
 
@@ -87,16 +96,19 @@ class GaussianMixtureLikelihood:
     def loglik_list(self, s: np.ndarray) -> list[float]:
         """log p(s | F_i) per hypothesis as a list: logsumexp over its components, max-shifted
         (plain Python over the 18 component values: cheaper than numpy's reduceat calls)."""
-        z = np.dot(self._A, s)
-        z -= self._b
-        z *= z
-        g = np.dot(z, self._Bsum).tolist()
-        out = [g[i] for i in self._first]
-        exp = math.exp
+        s1 = self._s1
+        s1[:-1] = s
+        g = np.dot(s1, np.dot(s1, self._W).reshape(self.d + 1, self._C)).tolist()   # s1^T W_c s1, all c
+        out = list(self._pick_first(g))
+        exp, log = math.exp, math.log
         for h, a, b in self._multi:
-            part = g[a:b]
-            m = max(part)
-            out[h] = m + math.log(sum([exp(v - m) for v in part]))
+            if b - a == 2:                            # two components: log(e^u + e^v) = max + log1p(e^-|u-v|)
+                u, v = g[a], g[a + 1]
+                out[h] = u + math.log1p(exp(v - u)) if u >= v else v + math.log1p(exp(u - v))
+            else:
+                part = g[a:b]
+                m = max(part)
+                out[h] = m + log(sum([exp(v - m) for v in part]))
         return out
 
     def loglik(self, s: np.ndarray) -> np.ndarray:

@@ -19,7 +19,8 @@ One step at time t_k with inputs u and a partial measurement y (valid mask)::
 
 How it is computed (the same quantities in fewer matrix products: on 11 states numpy's cost is
 per call, not per flop). P_pred, H P_pred and S are the blocks of the joint covariance of the
-predicted state and the measurement, one product with G = [F; H F]::
+predicted state and the measurement, one product with G = [F; H F] (the model writes F and H F
+straight into G)::
 
     J = cov([x_pred; y]) = G P G^T + [[Q dt, Q dt H^T], [H Q dt, H Q dt H^T + R]]
       = [[P_pred, P_pred H^T], [H P_pred, S]]
@@ -29,6 +30,9 @@ channels, zero at the others)::
 
     L J L^T = P_pred - K H P_pred - P_pred H^T K^T + K S K^T
             = (I - K H) P_pred (I - K H)^T + K R K^T
+
+The updated state comes out of the same product: with v = [x_pred; -r] (zero at the channels left
+out) as one more row under L J, [L J; v^T] L^T = [L J L^T; (L v)^T] and L v = x_pred + K r.
 
 NIS needs no second solve: H_a K = I - R_a S_a^-1, so S_a^-1 r_a = R_a^-1 (y_a - H_a x), and
 NIS = sum_i r_i (y_i - h_i(x)) / R_ii over the accepted channels.
@@ -69,14 +73,17 @@ class Ekf:
         self.dt_min, self.dt_max = float(dt_min), float(dt_max)
         self.t: float | None = None
         self.H = model.jacobian_h(self.x)
-        self.F = np.eye(n)                            # its own array: item writes into a view cost more
-        self._G = np.zeros((n + m, n))                # G = [F; H F] = [I; H] F
-        self._IH = np.vstack([np.eye(n), self.H])
-        self._L = np.zeros((n, n + m))                # [I | -K]
-        self._L[:, :n] = np.eye(n)
-        self.x_pred = self.x.copy()
+        # G = [F; H F] = [I; H] F, written by the model (F's constant part set here once)
+        self._G = np.vstack([np.eye(n), self.H])
+        self._GT = self._G.T
+        self._xl_pred = self.x.tolist()
         self.J = np.zeros((n + m, n + m))             # joint covariance of [x_pred; y]
-        self.P_pred = self.P.copy()
+        # L = [I | -K] (K's columns at the accepted channels); _LJ = [L J; v^T], v = [x_pred; -r]:
+        # _LJ L^T = [L J L^T; (L v)^T] = [P; (x_pred + K r)^T], the covariance and the state in one product
+        self._L = np.zeros((n, n + m))
+        self._L[:, :n] = np.eye(n)
+        self._L_gain = self._L[:, n:]
+        self._LJ = np.zeros((n + 1, n + m))
         self._y_pred = [0.0] * m
         self._innov = [math.nan] * m
         self._norm = [math.nan] * m
@@ -91,20 +98,47 @@ class Ekf:
         self.dof = 0
         self._gate_run = [0] * m
         self._gating = False                       # some channel's gate run is under way
-        self.K = np.zeros((n, 0))
 
     # ------------------------------------------------------------------------------------------
     # The hot path spends its time in numpy's per-call overhead (about 0.5 us a call on these tiny
     # arrays), not in arithmetic: the 5-channel bookkeeping (innovation, gate, NIS) is plain Python
-    # on lists, and the matrix work is five products a step (G P G^T, the solve, L J L^T; see the
-    # module docstring), on buffers allocated once.
+    # on lists, and the matrix work is five calls a step (G P G^T, the solve, [L J; v^T] L^T; see
+    # the module docstring), on buffers allocated once.
+
+    def __getstate__(self) -> dict:
+        """Copies and pickles leave out the views of L's gain columns and of G^T (a copied view would
+        no longer be a view of the copy's L or G); __setstate__ makes them again."""
+        state = self.__dict__.copy()
+        del state["_L_gain"], state["_GT"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._L_gain = self._L[:, N_STATE:]
+        self._GT = self._G.T
+
+    @property
+    def F(self) -> np.ndarray:
+        """df/dx of the last prediction (the top of G)."""
+        return self._G[:N_STATE]
+
+    @property
+    def x_pred(self) -> np.ndarray:
+        return np.array(self._xl_pred)
+
+    @property
+    def P_pred(self) -> np.ndarray:
+        return self.J[:N_STATE, :N_STATE]
+
+    @property
+    def K(self) -> np.ndarray:
+        """The last update's gain P_pred H_a^T S_a^-1, one column per accepted channel."""
+        return -self._L_gain[:, [i for i in range(N_MEAS) if self._used[i]]]
 
     def predict(self, u: np.ndarray, dt: float, q_density: np.ndarray | None = None) -> None:
         """x_pred = f(x, u, dt); J = G P G^T + Q_J(dt), whose blocks are P_pred, H P_pred and S."""
-        n = N_STATE
-        G, F = self._G, self.F
-        self.x_pred = self.model.f_and_jacobian(F, self.x, u, dt)
-        np.dot(self._IH, F, out=G)
+        G = self._G
+        self._xl_pred = self.model.f_and_jacobian(G, self.x.tolist(), u, dt)   # x_pred, and G = [F; H F]
         q = self.q_density if q_density is None else q_density
         # Q_J cached per q array (by identity: replace q_density rather than editing it in place) and dt
         if q is not self._q_last:
@@ -115,19 +149,18 @@ class Ekf:
             self._Qj = self._Qj_unit * dt
             self._Qj += self._Rj
             self._dt_last = dt
-        J = np.dot(np.dot(G, self.P), G.T)
+        J = np.dot(np.dot(G, self.P), self._GT)
         J += self._Qj
         self.J = J
-        self.P_pred = J[:n, :n]
 
     def _channel_set(self, used: tuple) -> tuple:
-        """Constants of one set of accepted channels: (their indices as a list, their columns in J and
-        L, the index of S_a in J, R_a's diagonal)."""
+        """Constants of one set of accepted channels: (their indices as a list, R_a's diagonal, the
+        mask that keeps S's accepted rows and columns, the identity at the others, the row mask)."""
         c = self._sets.get(used)
         if c is None:
+            a = np.asarray(used, float)
             idx = np.flatnonzero(used)
-            cols = N_STATE + idx
-            c = (idx.tolist(), cols, np.ix_(cols, cols), self.r_var[idx].tolist())
+            c = (idx.tolist(), self.r_var[idx].tolist(), np.outer(a, a), np.diag(1.0 - a), a[:, None])
             self._sets[used] = c
         return c
 
@@ -159,58 +192,68 @@ class Ekf:
     def update(self, y, valid) -> None:
         """Gate, then update with the accepted channels (Joseph form as L J L^T). Fills innovation, NIS."""
         n = N_STATE
-        xp, J = self.x_pred, self.J
+        J = self.J
         s_diag = J.diagonal()[n:].tolist()            # S_ii
-        xl = xp.tolist()
-        yl = y if isinstance(y, list) else y.tolist()
-        vl = valid if isinstance(valid, list) else valid.tolist()
+        xl = self._xl_pred
+        yl = y if type(y) is list else y.tolist()
+        vl = valid if type(valid) is list else valid.tolist()
         y_pred = [xl[0] + xl[10], xl[1], xl[2], xl[3], xl[4]]     # h(x) = [N + bN, T, P, W, V]
-        gate, sqrt = self.gate_sigma, math.sqrt
         if vl == _ALL_VALID and not self._gating:
-            # the usual step: every channel valid and none held by the gate; one test for all five
-            innov = [a - b for a, b in zip(yl, y_pred)]
-            norm = [r / sqrt(v) for r, v in zip(innov, s_diag)]
-            if max(norm) <= gate and min(norm) >= -gate:
-                gated, used, r_used = _NONE_GATED, _ALL_VALID, innov
-            else:
-                innov, norm, gated, used, r_used = self._gate(yl, vl, y_pred, s_diag)
-        else:
-            innov, norm, gated, used, r_used = self._gate(yl, vl, y_pred, s_diag)
+            # the usual step: every channel valid and none held by the gate, written out for the five
+            # channels (comprehensions over five items cost more than their arithmetic)
+            y0, y1, y2, y3, y4 = yl
+            r0, r1, r2, r3, r4 = y0 - y_pred[0], y1 - y_pred[1], y2 - y_pred[2], y3 - y_pred[3], y4 - y_pred[4]
+            sqrt, gate = math.sqrt, self.gate_sigma
+            z0, z1, z2, z3, z4 = r0 / sqrt(s_diag[0]), r1 / sqrt(s_diag[1]), r2 / sqrt(s_diag[2]), \
+                r3 / sqrt(s_diag[3]), r4 / sqrt(s_diag[4])
+            if (-gate <= z0 <= gate and -gate <= z1 <= gate and -gate <= z2 <= gate and -gate <= z3 <= gate
+                    and -gate <= z4 <= gate):
+                self._y_pred, self._innov, self._norm = y_pred, [r0, r1, r2, r3, r4], [z0, z1, z2, z3, z4]
+                self._gated, self._used, self.dof = _NONE_GATED, _ALL_VALID, N_MEAS
+                self._correct(J[n:, n:], J[n:, :n], xl + [-r0, -r1, -r2, -r3, -r4])
+                xn = self.x.tolist()
+                v0, v1, v2, v3, v4 = self.r_var_list
+                self.nis = (r0 * (y0 - xn[0] - xn[10]) / v0 + r1 * (y1 - xn[1]) / v1 + r2 * (y2 - xn[2]) / v2
+                            + r3 * (y3 - xn[3]) / v3 + r4 * (y4 - xn[4]) / v4)
+                return
+        innov, norm, gated, used, r_used = self._gate(yl, vl, y_pred, s_diag)
         self._y_pred, self._innov, self._norm, self._gated, self._used = y_pred, innov, norm, gated, used
         m = len(r_used)
         self.dof = m
         if m == 0:
-            self.x, self.P, self.nis = xp, self.P_pred.copy(), 0.0
+            self.x, self.P, self.nis = np.array(xl), J[:n, :n].copy(), 0.0
             return
-        L = self._L
+        v = xl + [-r if u else 0.0 for r, u in zip(innov, used)]
         if m == N_MEAS:
-            idx, r_var_a = None, self.r_var_list
-            HPa, S = J[n:, :n], J[n:, n:]
-        else:                                         # a partial set: its rows of H P and S
-            idx, cols, cols2, r_var_a = self._channel_set(tuple(used))
-            HPa, S = J[cols, :n], J[cols2]
-        # K^T = S^-1 H P by one Cholesky solve (LAPACK dposv)
-        _, KT, info = dposv(S, HPa, lower=1)
+            idx, r_var_a = list(range(N_MEAS)), self.r_var_list
+            self._correct(J[n:, n:], J[n:, :n], v)
+        else:
+            # a partial set: S with the rows and columns of the channels left out replaced by the
+            # identity's, and their rows of H P by zeros. The solve then gives S_a^-1 H_a P at the
+            # accepted rows and exactly zero at the others: K's columns there are zero
+            idx, r_var_a, keep, ident, rows = self._channel_set(tuple(used))
+            S = J[n:, n:] * keep
+            S += ident
+            self._correct(S, J[n:, :n] * rows, v)
+        xn = self.x.tolist()
+        post = [xn[0] + xn[10], xn[1], xn[2], xn[3], xn[4]]      # h(x) after the update
+        self.nis = sum([r * (yl[i] - post[i]) / rv for r, i, rv in zip(r_used, idx, r_var_a)])
+
+    def _correct(self, S: np.ndarray, HP: np.ndarray, v: list) -> None:
+        """K^T = S^-1 H P by one Cholesky solve (LAPACK dposv), then P and x from one product:
+        the Joseph form L J L^T with L = [I | -K] (K zero at the rows of S left out), and the state
+        as the last row of [L J; v^T] L^T, v = [x_pred; -r] (see _LJ in __init__)."""
+        n = N_STATE
+        _, KT, info = dposv(S, HP, lower=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
-        K = KT.T                                      # P H^T S^-1
-        self.K = K
-        x = xp + np.dot(r_used, KT)                   # x_pred + K r
-        self.x = x
-        # Joseph form as L J L^T, L = [I | -K] (zero columns for the channels left out)
-        if idx is None:
-            np.negative(K, out=L[:, n:])
-        else:
-            L[:, n:] = 0.0
-            L[:, cols] = -K
-        self.P = np.dot(np.dot(L, J), L.T)
-        xn = x.tolist()
-        post = [xn[0] + xn[10], xn[1], xn[2], xn[3], xn[4]]      # h(x) after the update
-        if idx is None:
-            nis = sum([r * (a - b) / v for r, a, b, v in zip(r_used, yl, post, r_var_a)])
-        else:
-            nis = sum([r * (yl[i] - post[i]) / v for r, i, v in zip(r_used, idx, r_var_a)])
-        self.nis = nis
+        np.negative(KT.T, self._L_gain)
+        L, LJ = self._L, self._LJ
+        np.dot(L, self.J, LJ[:n])
+        LJ[n] = v
+        out = np.dot(LJ, L.T)
+        self.P = out[:n]
+        self.x = out[n]
 
     # by-products of the last update as arrays (built on demand: the hot path keeps lists)
     @property

@@ -80,12 +80,14 @@ HEALTH_NAMES: tuple[str, ...] = STATE_NAMES[5:]
 IN, IT, IP, IW, IV, IDT, IDP, IETA, IDV, IA, IBN = range(N_STATE)
 # indices into u
 U_MODE, U_SP, U_CMD, U_LOAD, U_BLEED, U_STARTER, U_TIN, U_PAMB, U_TSTART = range(9)
-# flat indices (row * N_STATE + column) of the entries of F that f_and_jacobian writes
-_JAC_INDEX = (IN * N_STATE + IN, IN * N_STATE + IA,
-              IT * N_STATE + IT, IT * N_STATE + IW, IT * N_STATE + IN, IT * N_STATE + IDT,
-              IP * N_STATE + IP, IP * N_STATE + IN, IP * N_STATE + IDP,
-              IW * N_STATE + IW, IW * N_STATE + IETA,
-              IV * N_STATE + IV, IV * N_STATE + IN, IV * N_STATE + IDV)
+# the entries of F that f_and_jacobian writes, as (row, column); the measured rows are also H's rows
+_JAC_ENTRIES = ((IN, IN), (IN, IA),
+                (IT, IT), (IT, IW), (IT, IN), (IT, IDT),
+                (IP, IP), (IP, IN), (IP, IDP),
+                (IW, IW), (IW, IETA),
+                (IV, IV), (IV, IN), (IV, IDV))
+# h(x) = [N + bN, T, P, W, V]: row i of H F is F's row MEAS_ROW[i] (plus the constant e_bN in row 0)
+MEAS_ROW = (IN, IT, IP, IW, IV)
 START_MODES = (1.0, 2.0)         # START, ACCEL (gateway.contract.MODES)
 UNFUELLED_MODES = (0.0, 6.0)     # OFF, SHUTDOWN: no fuel, the spool runs down
 P_STD = 101.325  # kPa, ISA sea level
@@ -148,8 +150,9 @@ class ApuModel:
         self._curve = np.asarray(self.p.start_curve, float)
         self._decay_dt: float | None = None     # f_and_jacobian's cache of exp(-dt / tau)
         self._decay: tuple = ()
-        self._jac_array = None                 # the F array f_and_jacobian last wrote, and a view of it
-        self._jac_view = None
+        self._jac_array = None                 # the F array f_and_jacobian last wrote, a view of it and
+        self._jac_view = None                  # the flat indices it writes there
+        self._jac_flat = self._jac_flat_h = ()
 
     def __getstate__(self) -> dict:
         """Copies and pickles leave out f_and_jacobian's memoryview (it cannot be pickled; it is
@@ -263,21 +266,26 @@ class ApuModel:
         F[IV, IN] = gv * 2.0 * p.v2 * nr * dnr
         F[IV, IDV] = gv
 
-    def f_and_jacobian(self, F: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-        """x_{k+1} = f(x, u, dt), and F = df/dx written into F, in one pass of scalar arithmetic
-        (the EKF's hot path: Python floats from one tolist() are several times cheaper than numpy
-        scalars for 11 states; `f` and `jacobian_f` are the readable versions and the tests hold
-        the three to each other). F's health block must already be the identity."""
+    def f_and_jacobian(self, F: np.ndarray, x, u, dt: float) -> list[float]:
+        """x_{k+1} = f(x, u, dt) as a list, and F = df/dx written into F, in one pass of scalar
+        arithmetic (the EKF's hot path: Python floats are several times cheaper than numpy scalars
+        for 11 states; `f` and `jacobian_f` are the readable versions and the tests hold the three
+        to each other).
+
+        F is either (n, n), F itself, or (n + 5, n), G = [F; H F] (the EKF's stacked Jacobian): the
+        rows below n are then written too, row i being F's row MEAS_ROW[i] (H F's extra 1 at
+        [n, bN] never changes). Only the entries in _JAC_ENTRIES are written: the array's other
+        entries must already hold F's constant part (the health block's identity, zeros)."""
         p = self.p
         if F is not self._jac_array:                 # item writes through a memoryview of F's buffer:
-            if F.shape != (N_STATE, N_STATE) or F.dtype != np.float64 or not F.flags.c_contiguous:
-                raise ValueError("F must be a C-contiguous float64 (n, n) array")
-            self._jac_array, self._jac_view = F, memoryview(F).cast("B").cast("d")   # ~3x cheaper
+            self._prepare_jacobian_target(F)          # ~3x cheaper than F[i, j] = v
         f = self._jac_view
-        (k_n_n, k_n_a, k_t_t, k_t_w, k_t_n, k_t_dt, k_p_p, k_p_n, k_p_dp,
-         k_w_w, k_w_eta, k_v_v, k_v_n, k_v_dv) = _JAC_INDEX
-        xl = x.tolist()
-        ul = u if isinstance(u, list) else u.tolist()
+        (a_n_n, a_n_a, a_t_t, a_t_w, a_t_n, a_t_dt, a_p_p, a_p_n, a_p_dp,
+         a_w_w, a_w_eta, a_v_v, a_v_n, a_v_dv) = self._jac_flat
+        (b_n_n, b_n_a, b_t_t, b_t_w, b_t_n, b_t_dt, b_p_p, b_p_n, b_p_dp,
+         b_w_w, b_w_eta, b_v_v, b_v_n, b_v_dv) = self._jac_flat_h
+        xl = x if type(x) is list else x.tolist()
+        ul = u if type(u) is list else u.tolist()
         n, t, pp, w, v, dT, dP, eta, dV, a = xl[:10]
         mode, cmd, t_in = ul[U_MODE], ul[U_CMD], ul[U_TIN]
         nr = n / p.n_ref
@@ -302,48 +310,57 @@ class ApuModel:
                 c0 = curve[i]
                 target = c0 + (curve[i + 1] - c0) * (tau - i)
                 starting = tau >= p.deficit_from_s
-        unfuelled = mode == 0.0 or mode == 6.0
         nrpr = nr * pr
         fa = p.e1 / nrpr
         base = p.w0 + p.w1 * cmd
-        out = x.copy()
-        # N
-        if unfuelled:
+        # N (each entry written to F's row and to its H F row; the two are one index for plain F)
+        if mode == 0.0 or mode == 6.0:                # unfuelled: spool-down, EGT falls to the inlet
             den = 1.0 + p.spool_c / p.spool_d * n * (1.0 - ek)
-            out[IN] = n * ek / den
-            f[k_n_n] = ek / (den * den)
-            f[k_n_a] = 0.0
+            n_next = n * ek / den
+            f[a_n_n] = f[b_n_n] = ek / (den * den)
+            f[a_n_a] = f[b_n_a] = 0.0
             st = t_in + fa * w + dT
         else:
             sn = target * (1.0 - a) if starting else target
-            out[IN] = sn + (n - sn) * en
-            f[k_n_n] = en
-            f[k_n_a] = -gn * target if starting else 0.0
+            n_next = sn + (n - sn) * en
+            f[a_n_n] = f[b_n_n] = en
+            f[a_n_a] = f[b_n_a] = -gn * target if starting else 0.0
             st = p.e0 + p.et * t_in + fa * w + p.eb * ul[U_BLEED] + p.el * ul[U_LOAD] + dT
         # T: s_T = ... + e1 W theta_in / (Nr pr) + dT
-        out[IT] = st + (t - st) * et
-        f[k_t_t] = et
-        f[k_t_w] = gt * fa
-        f[k_t_n] = -gt * fa * w * dnr / nr
-        f[k_t_dt] = gt
+        f[a_t_t] = f[b_t_t] = et
+        f[a_t_w] = f[b_t_w] = gt * fa
+        f[a_t_n] = f[b_t_n] = -gt * fa * w * dnr / nr
+        f[a_t_dt] = f[b_t_dt] = gt
         # P: s_P = p0 + p1 Nr + p2 Nr^2 + dP
         sp = p.p0 + (p.p1 + p.p2 * nr) * nr + dP
-        out[IP] = sp + (pp - sp) * ep
-        f[k_p_p] = ep
-        f[k_p_n] = gp * (p.p1 + 2.0 * p.p2 * nr) * dnr
-        f[k_p_dp] = gp
+        f[a_p_p] = f[b_p_p] = ep
+        f[a_p_n] = f[b_p_n] = gp * (p.p1 + 2.0 * p.p2 * nr) * dnr
+        f[a_p_dp] = f[b_p_dp] = gp
         # W: s_W = (1 + eta)(w0 + w1 cmd)
         sw = (1.0 + eta) * base
-        out[IW] = sw + (w - sw) * ew
-        f[k_w_w] = ew
-        f[k_w_eta] = gw * base
+        f[a_w_w] = f[b_w_w] = ew
+        f[a_w_eta] = f[b_w_eta] = gw * base
         # V: s_V = v0 + v2 Nr^2 + dV
         sv = p.v0 + p.v2 * nr * nr + dV
-        out[IV] = sv + (v - sv) * ev
-        f[k_v_v] = ev
-        f[k_v_n] = gv * 2.0 * p.v2 * nr * dnr
-        f[k_v_dv] = gv
-        return out
+        f[a_v_v] = f[b_v_v] = ev
+        f[a_v_n] = f[b_v_n] = gv * 2.0 * p.v2 * nr * dnr
+        f[a_v_dv] = f[b_v_dv] = gv
+        return [n_next, st + (t - st) * et, sp + (pp - sp) * ep, sw + (w - sw) * ew, sv + (v - sv) * ev,
+                dT, dP, eta, dV, a, xl[IBN]]
+
+    def _prepare_jacobian_target(self, F: np.ndarray) -> None:
+        """The memoryview and flat indices f_and_jacobian writes F (or G = [F; H F]) through."""
+        n = N_STATE
+        if F.shape not in ((n, n), (n + N_MEAS, n)) or F.dtype != np.float64 or not F.flags.c_contiguous:
+            raise ValueError("F must be a C-contiguous float64 (n, n) or (n + 5, n) array")
+        flat = tuple(r * n + c for r, c in _JAC_ENTRIES)
+        if F.shape[0] == n:
+            flat_h = flat                               # plain F: the second write is the same entry
+        else:
+            row_h = {r: n + i for i, r in enumerate(MEAS_ROW)}
+            flat_h = tuple(row_h[r] * n + c for r, c in _JAC_ENTRIES)
+        self._jac_array, self._jac_view = F, memoryview(F).cast("B").cast("d")
+        self._jac_flat, self._jac_flat_h = flat, flat_h
 
     def steady_state_fast(self, u) -> list[float]:
         """The five physical states of `steady_state(u)` (no health deviation) in closed form:
