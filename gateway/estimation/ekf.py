@@ -75,15 +75,14 @@ class Ekf:
         self.H = model.jacobian_h(self.x)
         # G = [F; H F] = [I; H] F, written by the model (F's constant part set here once)
         self._G = np.vstack([np.eye(n), self.H])
-        self._GT = self._G.T
         self._xl_pred = self.x.tolist()
-        self.J = np.zeros((n + m, n + m))             # joint covariance of [x_pred; y]
+        self.J = np.zeros((n + m, n + m))             # joint covariance of [x_pred; y], in place each step
         # L = [I | -K] (K's columns at the accepted channels); _LJ = [L J; v^T], v = [x_pred; -r]:
         # _LJ L^T = [L J L^T; (L v)^T] = [P; (x_pred + K r)^T], the covariance and the state in one product
         self._L = np.zeros((n, n + m))
         self._L[:, :n] = np.eye(n)
-        self._L_gain = self._L[:, n:]
         self._LJ = np.zeros((n + 1, n + m))
+        self._views()
         self._y_pred = [0.0] * m
         self._innov = [math.nan] * m
         self._norm = [math.nan] * m
@@ -106,16 +105,27 @@ class Ekf:
     # the module docstring), on buffers allocated once.
 
     def __getstate__(self) -> dict:
-        """Copies and pickles leave out the views of L's gain columns and of G^T (a copied view would
-        no longer be a view of the copy's L or G); __setstate__ makes them again."""
+        """Copies and pickles leave out the views into G, J and L (a copied view would no longer be a
+        view of the copy's array); __setstate__ makes them again."""
         state = self.__dict__.copy()
-        del state["_L_gain"], state["_GT"]
+        for name in self._VIEWS:
+            del state[name]
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self._L_gain = self._L[:, N_STATE:]
+        self._views()
+
+    _VIEWS = ("_GT", "_S", "_HP", "_S_diag", "_L_gain")
+
+    def _views(self) -> None:
+        """Views into the step's buffers, made once: G^T, J's blocks S and H P and S's diagonal, L's
+        gain columns."""
+        n = N_STATE
         self._GT = self._G.T
+        self._S, self._HP = self.J[n:, n:], self.J[n:, :n]
+        self._S_diag = self._S.diagonal()
+        self._L_gain = self._L[:, n:]
 
     @property
     def F(self) -> np.ndarray:
@@ -128,6 +138,7 @@ class Ekf:
 
     @property
     def P_pred(self) -> np.ndarray:
+        """The last prediction's covariance (a view of J, valid until the next predict)."""
         return self.J[:N_STATE, :N_STATE]
 
     @property
@@ -149,18 +160,19 @@ class Ekf:
             self._Qj = self._Qj_unit * dt
             self._Qj += self._Rj
             self._dt_last = dt
-        J = np.dot(np.dot(G, self.P), self._GT)
+        J = np.dot(np.dot(G, self.P), self._GT, self.J)
         J += self._Qj
-        self.J = J
 
     def _channel_set(self, used: tuple) -> tuple:
         """Constants of one set of accepted channels: (their indices as a list, R_a's diagonal, the
-        mask that keeps S's accepted rows and columns, the identity at the others, the row mask)."""
+        mask of J's measurement rows [H P | S] that keeps the accepted rows of H P and the accepted
+        rows and columns of S, the identity at the channels left out)."""
         c = self._sets.get(used)
         if c is None:
             a = np.asarray(used, float)
             idx = np.flatnonzero(used)
-            c = (idx.tolist(), self.r_var[idx].tolist(), np.outer(a, a), np.diag(1.0 - a), a[:, None])
+            keep = np.hstack([np.repeat(a[:, None], N_STATE, axis=1), np.outer(a, a)])
+            c = (idx.tolist(), self.r_var[idx].tolist(), keep, np.diag(1.0 - a))
             self._sets[used] = c
         return c
 
@@ -193,7 +205,7 @@ class Ekf:
         """Gate, then update with the accepted channels (Joseph form as L J L^T). Fills innovation, NIS."""
         n = N_STATE
         J = self.J
-        s_diag = J.diagonal()[n:].tolist()            # S_ii
+        s_diag = self._S_diag.tolist()                # S_ii
         xl = self._xl_pred
         yl = y if type(y) is list else y.tolist()
         vl = valid if type(valid) is list else valid.tolist()
@@ -210,7 +222,7 @@ class Ekf:
                     and -gate <= z4 <= gate):
                 self._y_pred, self._innov, self._norm = y_pred, [r0, r1, r2, r3, r4], [z0, z1, z2, z3, z4]
                 self._gated, self._used, self.dof = _NONE_GATED, _ALL_VALID, N_MEAS
-                self._correct(J[n:, n:], J[n:, :n], xl + [-r0, -r1, -r2, -r3, -r4])
+                self._correct(self._S, self._HP, xl + [-r0, -r1, -r2, -r3, -r4])
                 xn = self.x.tolist()
                 v0, v1, v2, v3, v4 = self.r_var_list
                 self.nis = (r0 * (y0 - xn[0] - xn[10]) / v0 + r1 * (y1 - xn[1]) / v1 + r2 * (y2 - xn[2]) / v2
@@ -221,20 +233,21 @@ class Ekf:
         m = len(r_used)
         self.dof = m
         if m == 0:
-            self.x, self.P, self.nis = np.array(xl), J[:n, :n].copy(), 0.0
+            self.x, self.P, self.nis = np.array(xl), J[:n, :n].copy(), 0.0   # J is reused: a copy
             return
         v = xl + [-r if u else 0.0 for r, u in zip(innov, used)]
         if m == N_MEAS:
             idx, r_var_a = list(range(N_MEAS)), self.r_var_list
-            self._correct(J[n:, n:], J[n:, :n], v)
+            self._correct(self._S, self._HP, v)
         else:
             # a partial set: S with the rows and columns of the channels left out replaced by the
             # identity's, and their rows of H P by zeros. The solve then gives S_a^-1 H_a P at the
             # accepted rows and exactly zero at the others: K's columns there are zero
-            idx, r_var_a, keep, ident, rows = self._channel_set(tuple(used))
-            S = J[n:, n:] * keep
+            idx, r_var_a, keep, ident = self._channel_set(tuple(used))
+            rows = J[n:] * keep                       # [H P | S] of the accepted rows and columns
+            S = rows[:, n:]
             S += ident
-            self._correct(S, J[n:, :n] * rows, v)
+            self._correct(S, rows[:, :n], v)
         xn = self.x.tolist()
         post = [xn[0] + xn[10], xn[1], xn[2], xn[3], xn[4]]      # h(x) after the update
         self.nis = sum([r * (yl[i] - post[i]) / rv for r, i, rv in zip(r_used, idx, r_var_a)])
