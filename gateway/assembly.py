@@ -91,8 +91,10 @@ class Assembler:
 
     def vector(self, t: float) -> MeasurementVector:
         (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
-        y = np.array([v if t - tm <= lim else _NAN for v, tm, lim in zip(vy, ty, ly)])
-        u = np.array([v if t - tm <= lim else _NAN for v, tm, lim in zip(vu, tu, lu)])
+        yl = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vy, ty, ly)]
+        ul = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vu, tu, lu)]
         aux = {name: (v if t - tm <= lim and v == v else None)
                for name, v, tm, lim in zip(self._aux_names, va, ta, la)}
-        return MeasurementVector(t, y, y == y, u, u == u, aux)
+        y, u = np.array(yl), np.array(ul)
+        return MeasurementVector(t, y, y == y, u, u == u, aux,
+                                 (yl, [v == v for v in yl], ul, [v == v for v in ul]))

@@ -366,10 +366,9 @@ class Pipeline:
 
     def _measurement_record(self, m) -> dict:
         d = {"t": m.t}
-        for n, v, ok in zip(MEASURED_NAMES, m.y.tolist(), m.valid.tolist()):
+        y, valid, u, u_valid = m.lists()
+        for n, v, ok in zip(MEASURED_NAMES, y, valid):
             d[n] = v if ok else None
-        u = m.u.tolist()
-        u_valid = m.u_valid.tolist()
         for n, v, ok in zip(INPUT_NAMES, u, u_valid):
             d[n] = v if ok else None
         d["mode_name"] = MODES[int(u[0])] if u_valid[0] and 0 <= int(u[0]) < len(MODES) else None
@@ -380,10 +379,8 @@ class Pipeline:
         text = self._json_text
         t = m.t
         if text is not None and type(t) is float and tuple(m.aux) == _AUX_NAMES:
-            u = m.u.tolist()
-            u_valid = m.u_valid.tolist()
-            text("/apu/measurement", t, self._text.measurement(
-                t, m.y.tolist(), m.valid.tolist(), u, u_valid, u_valid[0], m.aux))
+            y, valid, u, u_valid = m.lists()
+            text("/apu/measurement", t, self._text.measurement(t, y, valid, u, u_valid, u_valid[0], m.aux))
         else:
             self._sink.json("/apu/measurement", t, self._measurement_record(m))
 

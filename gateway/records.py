@@ -29,6 +29,17 @@ class MeasurementVector:
     u: np.ndarray
     u_valid: np.ndarray
     aux: dict = field(default_factory=dict)
+    # (y, valid, u, u_valid) as lists, kept by whoever built them (the assembler) or made on the
+    # first call of lists(): the per-step consumers work on Python floats, not numpy scalars
+    _lists: tuple | None = field(default=None, repr=False, compare=False)
+
+    def lists(self) -> tuple[list, list, list, list]:
+        """(y, valid, u, u_valid) as lists of floats and bools (the same values as the arrays)."""
+        c = self._lists
+        if c is None:
+            c = self._lists = (np.asarray(self.y, float).tolist(), np.asarray(self.valid, bool).tolist(),
+                               np.asarray(self.u, float).tolist(), np.asarray(self.u_valid, bool).tolist())
+        return c
 
     def as_dict(self) -> dict:
         d = {"t": self.t}

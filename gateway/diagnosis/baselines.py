@@ -70,8 +70,7 @@ class ThresholdBaseline:
         self._nominal: list = []
 
     def step(self, m: MeasurementVector) -> BaselineStep:
-        ul_in = np.asarray(m.u, float).tolist()
-        uv_in = np.asarray(m.u_valid).tolist()
+        y_in, ok_in, ul_in, uv_in = m.lists()
         ul = self._ul
         for i in range(8):
             if uv_in[i] and math.isfinite(ul_in[i]):
@@ -84,8 +83,7 @@ class ThresholdBaseline:
             self._nominal = self.model.steady_state_fast(ul)
             self._nominal_key = key
         best, i = 0.0, 0
-        for j, (y, ok, nom, sig) in enumerate(zip(np.asarray(m.y, float).tolist(), np.asarray(m.valid).tolist(),
-                                                  self._nominal, self._sigma)):
+        for j, (y, ok, nom, sig) in enumerate(zip(y_in, ok_in, self._nominal, self._sigma)):
             if ok:
                 z = abs(y - nom) / sig
                 if z > best:                                   # NaN compares False: skipped
@@ -181,11 +179,11 @@ class _HealthyModelFilter:
         # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
         isfinite = math.isfinite
         u = self.u
-        for i, (v, ok) in enumerate(zip(np.asarray(m.u, float).tolist(), np.asarray(m.u_valid).tolist())):
+        y, valid_in, u_in, uv_in = m.lists()
+        for i, (v, ok) in enumerate(zip(u_in, uv_in)):
             if ok and isfinite(v):
                 u[i] = v                      # hold the last valid input
-        y = np.asarray(m.y, float).tolist()
-        valid = [bool(ok) and isfinite(v) for ok, v in zip(np.asarray(m.valid).tolist(), y)]
+        valid = [bool(ok) and isfinite(v) for ok, v in zip(valid_in, y)]
         init, x = self.init, self.ekf.x
         for i in range(5):
             if valid[i] and not init[i]:      # a channel's first valid sample starts its state

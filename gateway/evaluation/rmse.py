@@ -96,7 +96,7 @@ class Table1Series:
 
     def add_step(self, m, step) -> None:
         t = m.t
-        y, ok = np.asarray(m.y, float).tolist(), np.asarray(m.valid).tolist()
+        y, ok, _, _ = m.lists()
         for (ts, vs), i in zip(self.meas, self._mi):
             if ok[i]:
                 ts.append(t)

@@ -152,7 +152,7 @@ class TrendMonitor:
         t = float(step.t)
         x, sd = step.state, step.std
         xl = x.tolist()           # plain floats: numpy's per-element indexing costs more than the arithmetic
-        ul, uvl = m.u.tolist(), m.u_valid.tolist()
+        _, _, ul, uvl = m.lists()
         mode = ul[U_MODE] if uvl[U_MODE] else (self._prev_mode if self._prev_mode is not None else -1.0)
         dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), 1.0)
         self._last_t = t
