@@ -186,10 +186,8 @@ class Diagnoser:
         # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
         t = float(m.t)
         isfinite = math.isfinite
-        yl = np.asarray(m.y, float).tolist()
-        vl = [bool(v) and isfinite(a) for v, a in zip(np.asarray(m.valid).tolist(), yl)]
-        ul_in = np.asarray(m.u, float).tolist()
-        uv_in = np.asarray(m.u_valid).tolist()
+        yl, valid_in, ul_in, uv_in = m.lists()
+        vl = [v and isfinite(a) for v, a in zip(valid_in, yl)]
         ul = self._ul
         for i in range(8):
             if uv_in[i] and isfinite(ul_in[i]):
