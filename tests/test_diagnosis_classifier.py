@@ -51,7 +51,10 @@ def test_transition_matrix_is_row_stochastic():
 
 def _signature(fault=None, size=1.5, rng=None, sigma=0.1):
     s = rng.normal(0, sigma, D)
-    if fault == "egt_overtemp":
+    if fault == "egt_overtemp":                 # the governor's extra fuel comes with the EGT excess
+        s[S["egt_offset"]] += size
+        s[S["fuel_excess"]] += load_config()["classifier"]["overtemp_fuel_coupling"] * size
+    elif fault == "egt_sensor":                 # the reading alone
         s[S["egt_offset"]] += size
     elif fault == "oil_pressure_drop":
         s[S["oil_offset"]] -= size
@@ -83,6 +86,16 @@ def test_right_posterior_passes_beta_within_bounded_steps_after_onset(cfg, fault
     k = int(np.argmax(after >= 0.95))
     assert after[k] >= 0.95 and k <= 100                     # within 100 steps (2 s at 50 Hz)
     assert post[-1, H[fault]] > 0.95
+
+
+@pytest.mark.parametrize("size", [1.0, 1.5, 3.0])
+def test_an_egt_rise_without_the_fuel_is_a_sensor_fault_and_with_it_an_overtemp(cfg, size):
+    rng = np.random.default_rng(5)
+    for fault, expect in (("egt_sensor", "sensor_fault"), ("egt_overtemp", "egt_overtemp")):
+        clf = build_classifier(cfg)
+        post = _run(clf, [_signature(None, rng=rng) for _ in range(300)]
+                    + [_signature(fault, size=size, rng=rng) for _ in range(300)])
+        assert int(np.argmax(post[-1])) == H[expect] and post[-1, H[expect]] > 0.9
 
 
 def test_cleared_fault_lets_healthy_return(cfg):

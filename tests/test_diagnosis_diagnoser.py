@@ -14,12 +14,17 @@ from gateway.records import MeasurementVector
 SIG = np.array([820.0, 12.4, 18.7, 1.5, 0.25])
 
 
-def _u(t):
+def _u(t, extra_cmd=0.0):
     sp = 50500.0 if t > 2 else 43800.0
-    return np.array([4.0, sp, 10 + 50 * (sp / 50500) ** 2, 60.0, 10.0, 0.0, 288.15, 101.325])
+    return np.array([4.0, sp, 10 + 50 * (sp / 50500) ** 2 + extra_cmd, 60.0, 10.0, 0.0, 288.15, 101.325])
 
 
-def _vectors(n, seed=0, fault=None, onset=30.0, stuck_channel=None):
+# egt_overtemp: the turbine extracts less work, the governor adds fuel to hold speed (~0.12 kg/h per K of the
+# EGT excess the model leaves unexplained, see gateway/diagnosis/signature.py), so FuelCommand rises too
+OVERTEMP_KGH_PER_K = 0.12
+
+
+def _vectors(n, seed=0, fault=None, onset=30.0, stuck_channel=None, egt_k=30.0):
     cfg = load_config()
     model = ApuModel(ModelParams.from_config(cfg["model"]))
     rng = np.random.default_rng(seed)
@@ -27,15 +32,21 @@ def _vectors(n, seed=0, fault=None, onset=30.0, stuck_channel=None):
     out, frozen = [], None
     for k in range(n):
         t = 0.02 * k
+        level = min(1.0, max(0.0, (t - onset) / 2.0))
+        extra_cmd = 0.0
         if fault == "egt_overtemp" and t > onset:
-            x[5] = 30.0 * min(1.0, (t - onset) / 2.0)
-        x = model.f(x, _u(t), 0.02)
+            x[5] = egt_k * level
+            extra_cmd = OVERTEMP_KGH_PER_K * egt_k * level / model.p.w1
+        u = _u(t, extra_cmd)
+        x = model.f(x, u, 0.02)
         y = model.h(x) + rng.normal(0, SIG)
+        if fault == "egt_sensor_bias" and t > onset:
+            y[1] += egt_k                               # a step in the reading only: fuel and true EGT unchanged
         y = np.round(y, 2)
         if stuck_channel is not None and t > onset:
             frozen = y[stuck_channel] if frozen is None else frozen
             y[stuck_channel] = frozen
-        out.append(MeasurementVector(t, y, np.ones(5, bool), _u(t), np.ones(8, bool)))
+        out.append(MeasurementVector(t, y, np.ones(5, bool), u, np.ones(8, bool)))
     return out
 
 
@@ -58,6 +69,25 @@ def test_healthy_run_stays_normal_and_fault_is_raised_with_its_code():
     assert raised and raised[0].fault == "egt_overtemp" and raised[0].t > 30.0
     assert raised[0].spn == 520193 and raised[0].fmi == 0 and raised[0].occurrence_count == 1
     assert steps[-1].health_state == "CAUTION" and "egt_overtemp" in steps[-1].alarms
+
+
+def _first_raised(vectors):
+    d = Diagnoser(load_config())
+    steps = [d.step(m) for m in vectors]
+    raised = [e for s in steps for e in s.events if e.kind == "raised"]
+    return raised[0].fault if raised else None, steps
+
+
+@pytest.mark.parametrize("egt_k", [25.0, 45.0])
+def test_an_egt_sensor_bias_is_told_from_an_overtemp_by_the_fuel_flow(egt_k):
+    # the same EGT rise: with the governor's extra fuel it is an overtemp, without it the sensor
+    fault, steps = _first_raised(_vectors(2500, seed=5, fault="egt_overtemp", egt_k=egt_k))
+    assert fault == "egt_overtemp"
+    fault, steps = _first_raised(_vectors(2500, seed=5, fault="egt_sensor_bias", egt_k=egt_k))
+    assert fault == "sensor_fault" and steps[-1].health_state == "SENSOR_FAULT"
+    # and the signature says why: fuel_excess stays near 0 for the sensor (about 1.7-3 units for the overtemp)
+    from gateway.diagnosis.signature import SIGNATURE_NAMES
+    assert abs(steps[-1].signature[SIGNATURE_NAMES.index("fuel_excess")]) < 0.5
 
 
 def test_stuck_sensor_is_a_sensor_fault_never_an_engine_fault():
@@ -157,12 +187,15 @@ def test_an_operating_point_step_moving_the_egt_mismatch_is_no_fault(jump_k):
     assert raised == [] and top < 0.2
     if jump_k == 25.0:   # the former hold (4 s, reference tau 1 s, no discount) ended short of it
         _, raised = _fault_score(vectors, signature__transient_hold_s=4.0, classifier__hold_evidence_weight=1.0,
-                                 signature__tau_ref_hold_s=[1.0] * 6)
+                                 signature__tau_ref_hold_s=[1.0] * 7)
         assert raised == ["egt_overtemp"]
 
 
 def test_the_hold_discount_weighs_the_steps_transient_less():
-    vectors = _load_step_vectors(3000, 3, 60.0)
+    # 80 K: an EGT move without the governor's fuel has to pass for a sensor fault (a tenth of its prior per
+    # direction) since the signature has fuel_excess; the 60 K of the six-component signature's test no longer
+    # comes near a fault without the discount either
+    vectors = _load_step_vectors(3000, 3, 80.0)
     discounted, _ = _fault_score(vectors)
     full, _ = _fault_score(vectors, classifier__hold_evidence_weight=1.0)
     assert full > 0.2 and discounted < 0.5 * full

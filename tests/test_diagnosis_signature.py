@@ -7,7 +7,7 @@ import numpy as np
 from gateway.diagnosis.signature import SignatureTracker
 from gateway.estimation.model import N_STATE
 
-SCALE = np.array([18.0, 28.0, 0.02, 0.375, 0.2, 1200.0])
+SCALE = np.array([18.0, 28.0, 0.02, 0.375, 0.2, 1200.0, 2.0])
 
 
 def _tracker(op_predict_max):
@@ -102,8 +102,8 @@ def test_a_load_step_leaves_the_speed_scheduled_references_slow():
         oil = lambda t: np.array([0.0, -40.0 * min(max((t - 40.0) / 3.0, 0.0), 1.0), 0, 0, 0, 0])
         return _steady(tr, lambda t: 0.0, lambda t: 50.0, load_of_t=lambda t: 30.0 if t < 40.0 else 60.0,
                        x_extra=oil)[:, 1]
-    slow = run([1.0, 30.0, 1.0, 30.0, 1.0, 1.0])
-    fast = run([1.0] * 6)
+    slow = run([1.0, 30.0, 1.0, 30.0, 1.0, 1.0, 1.0])
+    fast = run([1.0] * 7)
     k = int(45.0 / 0.02)                               # just after the hold of the step at 40 s
     assert slow[k] < -1.2                              # -40 kPa / 28 kPa, minus the slow reference's share
     assert fast[k] > -0.3                              # the hold absorbed it

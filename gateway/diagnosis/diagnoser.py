@@ -74,17 +74,19 @@ def build_likelihood(cc: dict, d: int = len(SIGNATURE_NAMES)) -> GaussianMixture
             owner.append(H_INDEX[hyp])
 
     means.append(np.zeros(d)); covs.append(S0); weights.append(1.0); owner.append(0)
-    add("egt_overtemp", [unit(egt_offset=1.0)])
+    ce = float(cc.get("overtemp_fuel_coupling", 0.0))
+    add("egt_overtemp", [unit(egt_offset=1.0, fuel_excess=ce)])
     add("hung_start", [unit(accel_deficit=1.0)])
     add("oil_pressure_drop", [unit(oil_offset=-1.0)])
     c = float(cc["fuel_egt_coupling"])
     add("fuel_flow_anomaly", [unit(fuel_metering=1.0, egt_offset=c), unit(fuel_metering=-1.0, egt_offset=-c)])
     add("high_vibration", [unit(vib_excess=1.0)])
     cs = float(cc["fuel_sensor_egt_coupling"])
+    cf = float(cc.get("fuel_sensor_fuel_coupling", 0.0))
     sensor_dirs = []
     for sign in (1.0, -1.0):
         sensor_dirs += [unit(speed_offset=sign), unit(egt_offset=sign), unit(oil_offset=sign),
-                        unit(fuel_metering=sign, egt_offset=sign * cs), unit(vib_excess=sign)]
+                        unit(fuel_metering=sign, egt_offset=sign * cs, fuel_excess=sign * cf), unit(vib_excess=sign)]
     add("sensor_fault", sensor_dirs)
     means.append(np.zeros(d)); covs.append(S0 * float(cc["unknown_inflation"]))
     weights.append(1.0); owner.append(H_INDEX["unknown"])
@@ -144,7 +146,7 @@ class Diagnoser:
             float(sc["bleed_step_pct"]), float(sc["freeze_below_healthy"]), float(sc["warmup_s"]),
             float(sc["settle_s"]), bool(sc["carry_over"]), float(sc.get("op_predict_max", 0.0)),
             float(sc.get("op_learn_p_healthy", 0.9)), float(sc.get("fuel_command_resolution_pct", 0.0)),
-            sc.get("tau_ref_hold_s"))
+            sc.get("tau_ref_hold_s"), float(sc.get("fuel_carry_lookback_s", 0.0)))
         self.hold_evidence_weight = float(cc.get("hold_evidence_weight", 1.0))
         self.catalogue = FaultCatalogue.default()
         self.alarms = AlarmLatch(float(ac["raise_s"]), float(ac["clear_s"]), float(ac["clear_probability"]),

@@ -59,20 +59,56 @@ What is done instead:
 
        s_fuel <- sign(s_fuel) max(0, |s_fuel| - res / ((cmd - res / 2) scale_fuel))
 
-3. Data quality is a separate observation: a channel whose raw value repeats exactly for
+3. The seventh component, fuel_excess = (W - W_ref) / scale, W the EKF's estimate of the delivered fuel flow
+   (its fuel_flow state) in kg/h, tells a biased EGT sensor from a real overtemp, which the health
+   parameters alone cannot: both move egt_offset only. The physics: an overtemp (turbine damage, a worn
+   nozzle, a hot section losing efficiency) means the turbine extracts less shaft work from the same fuel;
+   the speed governor answers with more fuel until the shaft work is back, and the heat that was not
+   extracted leaves in the exhaust. Fuel added and EGT excess both scale with the lost work, so their ratio
+   is about constant over the operating points (in the bench plant ~0.12 kg/h per K of the EGT offset the
+   model leaves unexplained: 0.05 % fuel per K over a fuel flow of ~190 kg/h at full power, ~80 % of the
+   excess not explained by the model's fuel-air term). A biased or drifting EGT sensor changes the reading
+   only: no work is lost, the governor does not move, fuel_excess stays 0. The classifier's egt_overtemp
+   direction therefore has a fuel_excess part ([classifier] overtemp_fuel_coupling) and the EGT sensor
+   direction none. It also separates a fuel-flow sensor bias (the EKF's fuel flow follows the biased
+   reading) from a metering fault (the governor re-trims the command, the delivered fuel is unchanged).
+   The rest of the signature is untouched by it (fuel_metering, the delivered/commanded ratio, is another
+   quantity: an overtemp raises command and delivery together).
+
+   The fuel flow is set by the operating point (a generator-load or bleed step moves it by tens of kg/h,
+   the governor settles over seconds), unlike the health parameters, which the model already refers to
+   the operating point. So through every steady-mode hold its reference is the fuel flow less the deviation
+   carried from before the step, whatever P(healthy): a frozen reference (a fault being detected) would
+   otherwise turn each later step into a fuel excess, while the carry keeps a fault's excess across the
+   step. The carried deviation is the one fuel_carry_lookback_s before the step is seen (APU_Control with
+   load and bleed comes every 50 ms, the fuel flow every 10 ms: the governor's answer shows first). The
+   operating-point model does not predict it at the end of a hold (its linear fit from the few steady
+   stretches seen is off by 1-2 kg/h after a step, more than the carry). In steady operation it follows with
+   tau_ref_s and is frozen with the others while a fault is being detected.
+
+4. Data quality is a separate observation: a channel whose raw value repeats exactly for
    stuck_samples steps (the noise of a live sensor makes that improbable) is flagged
    stuck and left out of the update, and gives sensor_fault an extra likelihood.
+
+What nothing here separates: an oil-pressure sensor reading low from a real oil pressure drop (a real drop
+also warms the oil, 0.05 degC per kPa in the bench plant, but through the oil's ~40 s thermal lag, far
+slower than the detection, and a load step moves the oil temperature as much), and a vibration sensor
+reading high from real high vibration at the constant governed speed (the real one grows with speed^2, a
+bias does not; the speed only changes in the start and the shutdown). The prior decides those.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
-from gateway.estimation.model import HEALTH, HEALTH_NAMES, U_BLEED, U_CMD, U_LOAD, U_MODE, U_SP
+from gateway.estimation.model import HEALTH, HEALTH_NAMES, IW, U_BLEED, U_CMD, U_LOAD, U_MODE, U_SP
 
-SIGNATURE_NAMES: tuple[str, ...] = HEALTH_NAMES
+# the health parameters, then the delivered fuel flow (the EKF's fuel_flow state) against its reference
+SIGNATURE_NAMES: tuple[str, ...] = HEALTH_NAMES + ("fuel_excess",)
+N_HEALTH = len(HEALTH_NAMES)
 I_ACCEL = SIGNATURE_NAMES.index("accel_deficit")
 START_MODES = (1.0, 2.0)           # START, ACCEL (gateway.contract.MODES)
 STEADY_MODES = (3.0, 4.0, 5.0)     # RUN, LOAD, COOLDOWN (at speed, unloaded)
@@ -86,7 +122,7 @@ class SignatureTracker:
                  bleed_step_pct: float, freeze_below_healthy: float, warmup_s: float = 5.0,
                  settle_s: float = 5.0, carry_over: bool = True, op_predict_max: float = 0.0,
                  op_learn_p_healthy: float = 0.9, fuel_command_resolution_pct: float = 0.0,
-                 tau_ref_hold_s=None):
+                 tau_ref_hold_s=None, fuel_carry_lookback_s: float = 0.0):
         self.scale = np.asarray(scale, float)
         self.tau_ref_s = tau_ref_s
         self.tau_ref_transient_s = tau_ref_transient_s
@@ -130,13 +166,27 @@ class SignatureTracker:
         self.fuel_command_resolution_pct = float(fuel_command_resolution_pct)
         self._i_fuel = SIGNATURE_NAMES.index("fuel_metering")
         self._fuel_scale = float(self.scale[self._i_fuel])
+        self._theta = np.zeros(len(SIGNATURE_NAMES))   # health parameters + delivered fuel flow, this step
+        # (t, fuel_excess deviation) over the last fuel_carry_lookback_s: the fuel carried across a step is the
+        # deviation from before the governor began answering it (the step reaches us one APU_Control cycle late)
+        self.fuel_carry_lookback_s = float(fuel_carry_lookback_s)
+        self._fuel_hist: deque = deque()
 
     def step(self, t: float, dt: float, x: np.ndarray, u: np.ndarray, p_healthy: float) -> np.ndarray:
-        theta = x[HEALTH]
+        theta = self._theta
+        theta[:N_HEALTH] = x[HEALTH]
+        theta[N_HEALTH] = x[IW]
         ul = u.tolist()                        # plain floats: cheaper than numpy scalars here
         mode = ul[U_MODE]
         sp, load, bleed = ul[U_SP], ul[U_LOAD], ul[U_BLEED]
         last = self._u_last
+        ref = self.reference
+        if ref is not None:
+            h = self._fuel_hist
+            h.append((t, theta.item(N_HEALTH) - ref.item(N_HEALTH)))
+            lb = t - self.fuel_carry_lookback_s
+            while len(h) > 1 and h[1][0] <= lb:
+                h.popleft()
         if last is not None:
             d_sp, d_load, d_bleed = self._steps
             if (abs(sp - last[0]) > d_sp or abs(load - last[1]) > d_load or abs(bleed - last[2]) > d_bleed
@@ -147,6 +197,7 @@ class SignatureTracker:
                     self._hold_speed = True
                 if t >= self._transient_until and self.reference is not None:
                     self._carry = theta - self.reference        # the deviation built up before the step
+                    self._carry[N_HEALTH] = self._fuel_hist[0][1]
                     if last is not None:
                         self._pre = (np.array([1.0, last[1] / 100.0, last[2] / 100.0]), self.reference.copy())
                 self._transient_until = t + self.transient_hold_s
@@ -182,6 +233,12 @@ class SignatureTracker:
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
                 ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
+        if steady and t < self._transient_until and t - self._t0 >= self.warmup_s and t >= self._settle_until:
+            # the delivered fuel is set by the operating point (a load or bleed step moves it by tens of kg/h,
+            # the governor's response takes seconds), so a frozen reference would turn every step into a fuel
+            # excess: through a hold its reference is the fuel flow less the deviation built up before the
+            # step, whatever P(healthy) (a fault's fuel excess is carried over, not absorbed)
+            self.reference[N_HEALTH] = theta.item(N_HEALTH) - self._carry.item(N_HEALTH)
         if steady and not self.transient and self.op_predict_max > 0.0 and p_healthy >= self.op_learn_p_healthy \
                 and t - self._t0 >= self.warmup_s and t >= self._settle_until:
             self._k += 1
@@ -238,4 +295,6 @@ class SignatureTracker:
             return
         if v <= self.op_predict_max:
             shifted = ref_pre + (phi - phi_pre) @ C
-            self.reference[:] = shifted
+            # fuel_excess keeps what the hold carried over: the linear fit of the fuel flow on [1, L, B]
+            # from the few steady stretches seen predicts a step's fuel to 1-2 kg/h, worse than the carry
+            self.reference[:N_HEALTH] = shifted[:N_HEALTH]
