@@ -107,3 +107,37 @@ def test_a_load_step_leaves_the_speed_scheduled_references_slow():
     k = int(45.0 / 0.02)                               # just after the hold of the step at 40 s
     assert slow[k] < -1.2                              # -40 kPa / 28 kPa, minus the slow reference's share
     assert fast[k] > -0.3                              # the hold absorbed it
+
+
+def _fuel_run(lookback_s, fault_kgh=0.0, p_healthy_after=1.0):
+    """Steady LOAD at 30 kW, a step to 60 kW at t = 40 s that the fuel flow answers 40 ms before APU_Control
+    reports it (W rises by 0.4 kg/h per kW with a 0.3 s lag from t = 40.0), and a fuel excess of fault_kgh
+    from t = 30 s after which P(healthy) is p_healthy_after (a fault being detected freezes the reference)."""
+    tr = SignatureTracker(SCALE, 30.0, 1.0, 6.0, 500.0, 5.0, 5.0, 0.2, 5.0, 5.0, False, 0.0, 0.9, 0.0,
+                          [0.5, 30.0, 30.0, 30.0, 0.5, 0.5, 0.5], lookback_s)
+    out = []
+    for k in range(int(60.0 / 0.02)):
+        t = k * 0.02
+        w = 100.0 + 0.4 * 30.0 + (0.4 * 30.0 * (1.0 - np.exp(-(t - 40.0) / 0.3)) if t >= 40.0 else 0.0)
+        w += fault_kgh if t >= 30.0 else 0.0
+        load = 60.0 if t >= 40.04 else 30.0
+        x = np.zeros(N_STATE)
+        x[3] = w
+        u = np.array([4.0, 50500.0, 50.0, load, 0.0, 0.0, 288.15, 101.325, -1.0])
+        out.append(tr.step(t, 0.02, x, u, 1.0 if t < 31.0 else p_healthy_after)[-1])
+    return np.arange(len(out)) * 0.02, np.array(out)
+
+
+def test_a_fault_s_fuel_excess_is_carried_across_a_load_step_while_the_reference_is_frozen():
+    t, fx = _fuel_run(0.25, fault_kgh=3.0, p_healthy_after=0.0)
+    assert fx[(t > 33.0) & (t < 40.0)].min() > 1.3            # 3 kg/h / 2 kg/h
+    after = fx[(t > 41.0) & (t < 60.0)]
+    assert np.abs(after - 1.5).max() < 0.2                     # kept, and the step's 12 kg/h is not a fault
+
+
+def test_the_fuel_carried_over_a_step_is_from_before_the_governor_answered():
+    t, late = _fuel_run(0.0)
+    t, early = _fuel_run(0.25)
+    hold = (t > 40.5) & (t < 46.0)
+    assert late[hold].min() > 0.5                              # the carry took the first kg/h of the step
+    assert np.abs(early[hold]).max() < 0.05

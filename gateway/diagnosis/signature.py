@@ -81,10 +81,13 @@ What is done instead:
    carried from before the step, whatever P(healthy): a frozen reference (a fault being detected) would
    otherwise turn each later step into a fuel excess, while the carry keeps a fault's excess across the
    step. The carried deviation is the one fuel_carry_lookback_s before the step is seen (APU_Control with
-   load and bleed comes every 50 ms, the fuel flow every 10 ms: the governor's answer shows first). The
-   operating-point model does not predict it at the end of a hold (its linear fit from the few steady
-   stretches seen is off by 1-2 kg/h after a step, more than the carry). In steady operation it follows with
-   tau_ref_s and is frozen with the others while a fault is being detected.
+   load and bleed comes every 50 ms, the fuel flow every 10 ms: the governor's answer shows first).
+   When the hold ends, the operating-point model (op_predict_max > 0) moves it to what the new point
+   implies, as it does the others, and also while a fault is being detected (the others then stay frozen):
+   at governed speed the fuel flow is a function of load and bleed, so a fault's fuel excess that the carry
+   took in during the hold shows again. In steady operation it follows with tau_ref_s and is frozen with the
+   others while a fault is being detected. A fault that starts within a hold and is detected before the
+   hold ends (a step-like sensor bias) is isolated without its fuel part.
 
 4. Data quality is a separate observation: a channel whose raw value repeats exactly for
    stuck_samples steps (the noise of a live sensor makes that improbable) is flagged
@@ -233,6 +236,11 @@ class SignatureTracker:
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
                 ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
+        elif self.in_hold and not self.transient and self.op_predict_max > 0.0:
+            # a hold ends while a fault is being detected: the health references stay frozen, the fuel flow's
+            # moves to what the new operating point implies (it carried the fuel through the hold, and with
+            # it any excess a fault built up meanwhile)
+            self._predicted_shift(load, bleed, fuel_only=True)
         if steady and t < self._transient_until and t - self._t0 >= self.warmup_s and t >= self._settle_until:
             # the delivered fuel is set by the operating point (a load or bleed step moves it by tens of kg/h,
             # the governor's response takes seconds), so a frozen reference would turn every step into a fuel
@@ -276,7 +284,7 @@ class SignatureTracker:
         self.signature = sig
         return sig
 
-    def _predicted_shift(self, load: float, bleed: float) -> None:
+    def _predicted_shift(self, load: float, bleed: float, fuel_only: bool = False) -> None:
         """reference = reference before the step + C (phi_now - phi_before), when the healthy samples seen
         so far span the step's direction: d^T Cov(phi)^-1 d <= op_predict_max (d = the change of [L, B]/100);
         otherwise the reference keeps what it followed during the hold (the change is absorbed)."""
@@ -297,4 +305,7 @@ class SignatureTracker:
             shifted = ref_pre + (phi - phi_pre) @ C
             # fuel_excess keeps what the hold carried over: the linear fit of the fuel flow on [1, L, B]
             # from the few steady stretches seen predicts a step's fuel to 1-2 kg/h, worse than the carry
-            self.reference[:N_HEALTH] = shifted[:N_HEALTH]
+            if fuel_only:
+                self.reference[N_HEALTH] = shifted[N_HEALTH]
+            else:
+                self.reference[:] = shifted
