@@ -287,7 +287,8 @@ class SignatureTracker:
     def _predicted_shift(self, load: float, bleed: float, fuel_only: bool = False) -> None:
         """reference = reference before the step + C (phi_now - phi_before), when the healthy samples seen
         so far span the step's direction: d^T Cov(phi)^-1 d <= op_predict_max (d = the change of [L, B]/100);
-        otherwise the reference keeps what it followed during the hold (the change is absorbed)."""
+        otherwise the reference keeps what it followed during the hold (the change is absorbed). fuel_only:
+        only the fuel_excess reference moves."""
         if self._pre is None or self._n < 20:
             return
         phi_pre, ref_pre = self._pre
@@ -303,9 +304,7 @@ class SignatureTracker:
             return
         if v <= self.op_predict_max:
             shifted = ref_pre + (phi - phi_pre) @ C
-            # fuel_excess keeps what the hold carried over: the linear fit of the fuel flow on [1, L, B]
-            # from the few steady stretches seen predicts a step's fuel to 1-2 kg/h, worse than the carry
-            if fuel_only:
+            if fuel_only:                        # a fault is being detected: the health references stay
                 self.reference[N_HEALTH] = shifted[N_HEALTH]
             else:
                 self.reference[:] = shifted
