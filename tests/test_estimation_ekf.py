@@ -166,6 +166,8 @@ def test_nis_equals_the_innovation_form_with_the_prior_covariance(valid):
         assert ekf.dof == idx.size
         np.testing.assert_allclose(ekf.innovation[idx], r, rtol=1e-12)
         np.testing.assert_allclose(ekf.nis, r @ np.linalg.solve(S, r), rtol=1e-8)
+        # the gain, one column per accepted channel: P_pred H_a^T S_a^-1
+        np.testing.assert_allclose(ekf.K, ekf.P_pred @ H.T @ np.linalg.inv(S), rtol=1e-7, atol=1e-12)
 
 
 def test_fast_path_f_and_jacobian_equal_the_readable_ones():

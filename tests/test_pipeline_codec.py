@@ -112,6 +112,24 @@ def test_assembler_steps_on_frame_time_and_marks_stale_channels():
     assert last.valid[0] and last.y[0] == pytest.approx(1008)
     # a late frame (timestamp before the clock) updates values but does not trigger a step
     assert a.add(_decoded("APU_EngineData1", {"RotorSpeed": 5, "EGT": 500, "FuelFlow": 10}, 0.05)) is None
+    # the lists the per-step consumers read hold the arrays' values (NaN where stale, valid False there)
+    for v in vectors:
+        y, valid, u, u_valid = v.lists()
+        np.testing.assert_array_equal(np.array(y), v.y)
+        assert valid == v.valid.tolist() and u_valid == v.u_valid.tolist()
+        np.testing.assert_array_equal(np.array(u), v.u)
+    assert last.lists()[1][2] is False and math.isnan(last.lists()[0][2])
+
+
+def test_a_vector_built_from_arrays_gives_the_same_lists():
+    from gateway.records import MeasurementVector
+    y = np.array([50500.0, np.nan, 420.0, 118.0, 3.0])
+    u = np.arange(8, dtype=float)
+    m = MeasurementVector(1.0, y, y == y, u, np.ones(8, int))
+    yl, vl, ul, uvl = m.lists()
+    assert vl == [True, False, True, True, True] and uvl == [True] * 8
+    assert yl[0] == 50500.0 and math.isnan(yl[1]) and ul == u.tolist()
+    assert m.lists() is m.lists()          # made once
 
 
 def test_encoder_frames_decode_with_cantools_and_pass_e2e():
