@@ -47,7 +47,7 @@ class BaselineStep:
     t: float
     score: float
     decision: str
-    posterior: np.ndarray | None = None
+    posterior: list | None = None
 
 
 def _bconf(config: dict) -> dict:
@@ -109,27 +109,33 @@ class LiteralBayesBaseline:
     def __init__(self, config: dict):
         self.diag = Diagnoser(config)                 # EKF + signatures shared in design, not in state
         self.beta = float(config["classifier"]["beta"])
-        self.posterior = self.diag.classifier.prior.copy()
+        self.posterior = self.diag.classifier.prior.tolist()
 
     def step_with(self, m: MeasurementVector, d) -> BaselineStep:
         """From the method's own step of the same configuration: its signature's log-likelihoods
         (the same mixture's numbers) when the step carries them, else the signature itself."""
         ll = getattr(d, "signature_loglik", None)
         post = self.update(d.signature) if ll is None else self.update_loglik(ll)
-        score = 1.0 - float(post[0])
-        decision = HYPOTHESES[1 + int(np.argmax(post[1:]))] if score >= self.beta else "healthy"
+        score = 1.0 - post[0]
+        if score >= self.beta:
+            faults = post[1:]
+            decision = HYPOTHESES[1 + faults.index(max(faults))]   # the first maximum, as argmax
+        else:
+            decision = "healthy"
         return BaselineStep(m.t, score, decision, post)     # never written in place: no copy
 
-    def update(self, s: np.ndarray) -> np.ndarray:
-        """pi_k = p(s_k | F) pi_{k-1} / sum(...) in plain probabilities (a new array each step)."""
+    def update(self, s: np.ndarray) -> list:
+        """pi_k = p(s_k | F) pi_{k-1} / sum(...) in plain probabilities (a new list each step)."""
         return self.update_loglik(self.diag.classifier.lik.loglik_list(s))
 
-    def update_loglik(self, ll: list) -> np.ndarray:
-        """The same from log p(s_k | F_i) (a list per hypothesis)."""
-        like = np.exp(np.array(ll))
-        p = like * self.posterior
-        total = float(p.sum())
-        self.posterior = p / total if total > 0 and math.isfinite(total) else self.posterior
+    def update_loglik(self, ll: list) -> list:
+        """The same from log p(s_k | F_i) (a list per hypothesis; 8 values: plain Python floats,
+        which underflow to exactly 0 as numpy's do)."""
+        exp = math.exp
+        p = [exp(a) * b for a, b in zip(ll, self.posterior)]
+        total = sum(p)
+        if total > 0 and math.isfinite(total):
+            self.posterior = [v / total for v in p]
         return self.posterior
 
     def step(self, m: MeasurementVector) -> BaselineStep:
