@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from gateway.codec.decode import DecodedFrame
-from gateway.contract import AUXILIARY, INPUTS, MEASURED, cycle_time_s
+from gateway.contract import AUX_NAMES, AUXILIARY, INPUTS, MEASURED, cycle_time_s
 from gateway.records import MeasurementVector
 
 
@@ -49,7 +49,6 @@ class Assembler:
         # message -> [(signal, values list, times list, index)]: the lists themselves, no lookup per frame
         self._targets = {msg: [(sig, self.values[kind], self.times[kind], idx) for sig, kind, idx in slots]
                          for msg, slots in self.slots.items()}
-        self._aux_names = tuple(name for name, *_rest in AUXILIARY)
         self.last_step_t: float | None = None
         self.clock = -math.inf  # latest frame time seen
 
@@ -94,7 +93,7 @@ class Assembler:
         yl = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vy, ty, ly)]
         ul = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vu, tu, lu)]
         aux = {name: (v if t - tm <= lim and v == v else None)
-               for name, v, tm, lim in zip(self._aux_names, va, ta, la)}
+               for name, v, tm, lim in zip(AUX_NAMES, va, ta, la)}
         y, u = np.array(yl), np.array(ul)
         return MeasurementVector(t, y, y == y, u, u == u, aux,
                                  (yl, [v == v for v in yl], ul, [v == v for v in ul]))

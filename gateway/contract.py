@@ -44,6 +44,7 @@ INPUT_NAMES: tuple[str, ...] = tuple(i[0] for i in INPUTS)
 AUXILIARY: tuple[tuple[str, str, str, str], ...] = (
     ("oil_temp", "APU_EngineData2", "OilTemp", "degC"),
 )
+AUX_NAMES: tuple[str, ...] = tuple(a[0] for a in AUXILIARY)
 
 # Operating modes, as APU_Control.Mode's value table.
 MODES: tuple[str, ...] = ("OFF", "START", "ACCEL", "RUN", "LOAD", "COOLDOWN", "SHUTDOWN")

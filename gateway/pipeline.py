@@ -37,7 +37,7 @@ from gateway.assembly import Assembler
 from gateway.codec.decode import FastDecoder
 from gateway.codec.e2e import CounterMonitor
 from gateway.codec.encode import GatewayEncoder
-from gateway.contract import AUXILIARY, ECU_MESSAGES, HYPOTHESES, INPUT_NAMES, MEASURED_NAMES, MODES
+from gateway.contract import AUX_NAMES, ECU_MESSAGES, HYPOTHESES, INPUT_NAMES, MEASURED_NAMES, MODES
 from gateway.diagnosis import Diagnoser
 from gateway.estimation.model import STATE_NAMES
 from gateway.faults import FaultCatalogue
@@ -113,9 +113,14 @@ def _num(v) -> float | None:
 
 _NEG_INF = -math.inf
 
+def sink_wants(sink, topic: str) -> bool:
+    """Whether `sink` takes records of `topic` (a sink without `wants` takes everything)."""
+    wants = getattr(sink, "wants", None)
+    return wants is None or bool(wants(topic))
+
+
 # the records written at every estimator step: built only for a sink that wants them
 STEP_TOPICS = ("/apu/measurement", "/apu/estimate", "/apu/innovation", "/apu/posterior")
-_AUX_NAMES = tuple(a[0] for a in AUXILIARY)
 
 
 def _named(names, values) -> dict:
@@ -127,7 +132,7 @@ class Pipeline:
     def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus"):
         self.db = db
         self.config = config
-        self._text = RecordText(STATE_NAMES, MEASURED_NAMES, INPUT_NAMES, HYPOTHESES, _AUX_NAMES, MODES)
+        self._text = RecordText(STATE_NAMES, MEASURED_NAMES, INPUT_NAMES, HYPOTHESES, AUX_NAMES, MODES)
         self.sink = sink
         self.listen_only = listen_only
         self.ts_source = ts_source
@@ -182,8 +187,7 @@ class Pipeline:
     def sink(self, sink) -> None:
         """Also settles, once per sink, which per-step records are built and in which form."""
         self._sink = sink
-        wants = getattr(sink, "wants", None)
-        want = {topic: wants is None or bool(wants(topic)) for topic in STEP_TOPICS}
+        want = {topic: sink_wants(sink, topic) for topic in STEP_TOPICS}
         self._want_measurement = want["/apu/measurement"]
         self._want_estimator = (want["/apu/estimate"], want["/apu/innovation"], want["/apu/posterior"])
         self._want_any_estimator = any(self._want_estimator)
@@ -365,20 +369,12 @@ class Pipeline:
         return out
 
     def _measurement_record(self, m) -> dict:
-        d = {"t": m.t}
-        y, valid, u, u_valid = m.lists()
-        for n, v, ok in zip(MEASURED_NAMES, y, valid):
-            d[n] = v if ok else None
-        for n, v, ok in zip(INPUT_NAMES, u, u_valid):
-            d[n] = v if ok else None
-        d["mode_name"] = MODES[int(u[0])] if u_valid[0] and 0 <= int(u[0]) < len(MODES) else None
-        d.update(m.aux)
-        return d
+        return m.as_dict()
 
     def _log_measurement(self, m) -> None:
         text = self._json_text
         t = m.t
-        if text is not None and type(t) is float and tuple(m.aux) == _AUX_NAMES:
+        if text is not None and type(t) is float and tuple(m.aux) == AUX_NAMES:
             y, valid, u, u_valid = m.lists()
             text("/apu/measurement", t, self._text.measurement(t, y, valid, u, u_valid, u_valid[0], m.aux))
         else:

@@ -6,7 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gateway.contract import INPUT_NAMES, MEASURED_NAMES
+import math
+
+from gateway.contract import INPUT_NAMES, MEASURED_NAMES, MODES
 
 
 @dataclass(slots=True)
@@ -41,12 +43,24 @@ class MeasurementVector:
                                np.asarray(self.u, float).tolist(), np.asarray(self.u_valid, bool).tolist())
         return c
 
+    def hold_inputs(self, held: list) -> None:
+        """held[i] = u[i] where u[i] is valid and finite: the last valid value of each input is held."""
+        isfinite = math.isfinite
+        _, _, u, u_valid = self.lists()
+        for i, (v, ok) in enumerate(zip(u, u_valid)):
+            if ok and isfinite(v):
+                held[i] = v
+
     def as_dict(self) -> dict:
+        """The /apu/measurement record: {"t", <measured>: y or None, <inputs>: u or None, "mode_name",
+        <aux>} (gateway.recording.jsontext writes the same record as text)."""
         d = {"t": self.t}
-        for i, n in enumerate(MEASURED_NAMES):
-            d[n] = float(self.y[i]) if self.valid[i] else None
-        for i, n in enumerate(INPUT_NAMES):
-            d[n] = float(self.u[i]) if self.u_valid[i] else None
+        y, valid, u, u_valid = self.lists()
+        for n, v, ok in zip(MEASURED_NAMES, y, valid):
+            d[n] = v if ok else None
+        for n, v, ok in zip(INPUT_NAMES, u, u_valid):
+            d[n] = v if ok else None
+        d["mode_name"] = MODES[int(u[0])] if u_valid[0] and 0 <= int(u[0]) < len(MODES) else None
         d.update(self.aux)
         return d
 

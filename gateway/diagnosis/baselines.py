@@ -63,18 +63,15 @@ class ThresholdBaseline:
         self.recent: deque = deque(maxlen=int(bc.get("threshold_persist_steps", 25)))
         self.model = ApuModel(ModelParams.from_config(config["model"]))
         self.sigma = np.asarray(config["ekf"]["r_sigma"], float)
-        self.u = np.asarray(config["ekf"]["u_default"], float).copy()
-        self._ul = self.u.tolist()
+        self._ul = [float(v) for v in config["ekf"]["u_default"]]     # the inputs, last valid held
         self._sigma = self.sigma.tolist()
         self._nominal_key = None
         self._nominal: list = []
 
     def step(self, m: MeasurementVector) -> BaselineStep:
-        y_in, ok_in, ul_in, uv_in = m.lists()
+        y_in, ok_in, _, _ = m.lists()
         ul = self._ul
-        for i in range(8):
-            if uv_in[i] and math.isfinite(ul_in[i]):
-                ul[i] = ul_in[i]
+        m.hold_inputs(ul)
         if ul[0] not in STEADY_MODES:
             self.recent.clear()
             return BaselineStep(m.t, 0.0, "healthy")          # fixed limits apply in steady running
@@ -156,7 +153,7 @@ class _HealthyModelFilter:
         self.q_frozen = self.q_learn.copy()
         self.q_frozen[HEALTH] = 0.0
         self.learn_s = float(_bconf(config).get("learn_s", 10.0))
-        self.u = np.asarray(config["ekf"]["u_default"], float).copy()
+        self.u = [float(v) for v in config["ekf"]["u_default"]]      # the inputs, last valid held
         self.init = [False] * 5
         self._steady_since: float | None = None
         self.testing = False
@@ -185,10 +182,8 @@ class _HealthyModelFilter:
         # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
         isfinite = math.isfinite
         u = self.u
-        y, valid_in, u_in, uv_in = m.lists()
-        for i, (v, ok) in enumerate(zip(u_in, uv_in)):
-            if ok and isfinite(v):
-                u[i] = v                      # hold the last valid input
+        m.hold_inputs(u)
+        y, valid_in, _, _ = m.lists()
         valid = [bool(ok) and isfinite(v) for ok, v in zip(valid_in, y)]
         init, x = self.init, self.ekf.x
         for i in range(5):
@@ -227,7 +222,7 @@ class CusumBaseline:
         k = self.k
         gp, gm = self.gp, self.gm
         best, i = -math.inf, 0
-        for j, z in enumerate(ekf.normalized.tolist()):
+        for j, z in enumerate(ekf.normalized_list):
             if z != z:
                 z = 0.0                                   # a channel left out of the update
             z = -10.0 if z < -10.0 else (10.0 if z > 10.0 else z)

@@ -188,12 +188,10 @@ class Diagnoser:
         # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
         t = float(m.t)
         isfinite = math.isfinite
-        yl, valid_in, ul_in, uv_in = m.lists()
+        yl, valid_in, _, _ = m.lists()
         vl = [v and isfinite(a) for v, a in zip(valid_in, yl)]
         ul = self._ul
-        for i in range(8):
-            if uv_in[i] and isfinite(ul_in[i]):
-                ul[i] = ul_in[i]                          # hold the last valid input
+        m.hold_inputs(ul)                               # the last valid value of each input
         mode = ul[0]
         if mode in START_MODES:                         # time since the start began (start curve)
             if self._start_t is None:

@@ -201,8 +201,7 @@ class SignatureTracker:
                 if t >= self._transient_until and self.reference is not None:
                     self._carry = theta - self.reference        # the deviation built up before the step
                     self._carry[N_HEALTH] = self._fuel_hist[0][1]
-                    if last is not None:
-                        self._pre = (np.array([1.0, last[1] / 100.0, last[2] / 100.0]), self.reference.copy())
+                    self._pre = (np.array([1.0, last[1] / 100.0, last[2] / 100.0]), self.reference.copy())
                 self._transient_until = t + self.transient_hold_s
                 self._u_last = (sp, load, bleed)
         if mode != self._mode_last and mode in STEADY_MODES and self._mode_last not in STEADY_MODES:
@@ -212,6 +211,8 @@ class SignatureTracker:
         self._mode_last = mode
         steady = mode in STEADY_MODES
         self.transient = t < self._transient_until or not steady
+        # a steady-mode hold ended with this sample: the operating-point model may move the reference
+        hold_ended = self.in_hold and not self.transient and self.op_predict_max > 0.0
         if self.reference is None:
             self.reference = theta.copy()
             self._t0 = t
@@ -225,8 +226,8 @@ class SignatureTracker:
             # less the deviation accumulated before the step (a fault's progress survives it)
             self.reference[:] = theta - self._carry
         elif p_healthy >= self.freeze_below_healthy:
-            if self.in_hold and not self.transient and self.op_predict_max > 0.0:
-                self._predicted_shift(load, bleed)       # hold over: the reference the operating point implies
+            if hold_ended:
+                self._predicted_shift(load, bleed)       # the reference the operating point implies
             ref = self.reference
             if self.transient and not self._hold_speed:
                 if dt != self._hold_dt:                  # the gains for this dt (nearly always the last one)
@@ -236,7 +237,7 @@ class SignatureTracker:
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
                 ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
-        elif self.in_hold and not self.transient and self.op_predict_max > 0.0:
+        elif hold_ended:
             # a hold ends while a fault is being detected: the health references stay frozen, the fuel flow's
             # moves to what the new operating point implies (it carried the fuel through the hold, and with
             # it any excess a fault built up meanwhile)

@@ -51,6 +51,13 @@ from scipy.linalg.lapack import dposv
 from gateway.estimation.model import N_MEAS, N_STATE, ApuModel
 
 _ALL_VALID = [True] * N_MEAS
+_ALL_CHANNELS = list(range(N_MEAS))
+
+
+def _h(x: list) -> list:
+    """h(x) = [N + bN, T, P, W, V] on the state as a list (ApuModel.h, without numpy)."""
+    return [x[0] + x[10], x[1], x[2], x[3], x[4]]
+
 _NONE_GATED = [False] * N_MEAS
 
 
@@ -209,7 +216,7 @@ class Ekf:
         xl = self._xl_pred
         yl = y if type(y) is list else y.tolist()
         vl = valid if type(valid) is list else valid.tolist()
-        y_pred = [xl[0] + xl[10], xl[1], xl[2], xl[3], xl[4]]     # h(x) = [N + bN, T, P, W, V]
+        y_pred = _h(xl)
         if vl == _ALL_VALID and not self._gating:
             # the usual step: every channel valid and none held by the gate, written out for the five
             # channels (comprehensions over five items cost more than their arithmetic)
@@ -237,7 +244,7 @@ class Ekf:
             return
         v = xl + [-r if u else 0.0 for r, u in zip(innov, used)]
         if m == N_MEAS:
-            idx, r_var_a = list(range(N_MEAS)), self.r_var_list
+            idx, r_var_a = _ALL_CHANNELS, self.r_var_list
             self._correct(self._S, self._HP, v)
         else:
             # a partial set: S with the rows and columns of the channels left out replaced by the
@@ -248,8 +255,7 @@ class Ekf:
             S = rows[:, n:]
             S += ident
             self._correct(S, rows[:, :n], v)
-        xn = self.x.tolist()
-        post = [xn[0] + xn[10], xn[1], xn[2], xn[3], xn[4]]      # h(x) after the update
+        post = _h(self.x.tolist())                   # h(x) after the update
         self.nis = sum([r * (yl[i] - post[i]) / rv for r, i, rv in zip(r_used, idx, r_var_a)])
 
     def _correct(self, S: np.ndarray, HP: np.ndarray, v: list) -> None:
@@ -267,6 +273,11 @@ class Ekf:
         out = np.dot(LJ, L.T)
         self.P = out[:n]
         self.x = out[n]
+
+    @property
+    def normalized_list(self) -> list:
+        """The last update's normalised innovations as the list the filter keeps (do not modify)."""
+        return self._norm
 
     # by-products of the last update as arrays (built on demand: the hot path keeps lists)
     @property

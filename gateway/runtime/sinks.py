@@ -9,10 +9,7 @@ from __future__ import annotations
 
 import json as _json
 
-
-def _wants(sink, topic: str) -> bool:
-    wants = getattr(sink, "wants", None)
-    return wants is None or bool(wants(topic))
+from gateway.pipeline import sink_wants as _wants
 
 
 class TeeSink:
