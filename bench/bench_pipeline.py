@@ -2,10 +2,18 @@
 
 decode_fps            FastDecoder.decode (incl. E2E CRC and range checks) on recorded ECU frames,
                       beside decode_cantools_fps: plain Database.decode_message per frame.
-replay_fps            frames/s through the whole pipeline including the MCAP log (one core): decode,
-                      E2E, assembly, EKF + classifier, encoding of the gateway's frames, every topic
-                      logged; beside replay_cantools_log_fps: cantools decode + one JSON record per
-                      frame into MCAP (what a notebook would do, without any diagnosis).
+replay_fps            frames/s through the whole pipeline including the MCAP log (one core) for a log
+                      of a fully loaded 1 Mbit/s bus: the ECU's own traffic (~180 frames/s) and
+                      other nodes' frames (ids outside the DBC) to 8,000 frames/s in all, the traffic
+                      the live benchmark offers. Every frame is logged, looked up, counted and
+                      scheduled; the ECU's are decoded, E2E-checked and assembled, each vector runs
+                      the EKF + classifier, the gateway's frames are encoded, every topic logged.
+                      Beside it replay_cantools_log_fps on the same log: every frame as a JSON record
+                      into MCAP, and what cantools decodes as a second one (what a notebook would do,
+                      without any diagnosis).
+replay_ecu_only_fps   the same on the ECU's traffic alone: a diagnosis step every 3.6 frames, so
+                      the figure is bound by the step (~5,500 steps/s); beside it the log's
+                      real-time factor (seconds of log replayed per second).
 live_sustained_fps    8,000 frames/s offered on python-can's virtual bus (ECU traffic plus unrelated
 live_lost_frames      ids) for 30 s (--quick: 5 s) to the live loop with an MCAP log; lost = offered
                       minus frames in the log; beside live_offered_fps.
@@ -50,6 +58,23 @@ def bench_decode(frames):
     return ours, ref
 
 
+OTHER_NODE_IDS = tuple(range(0x6A0, 0x6B0))   # 16 ids of other nodes, none in the DBC
+
+
+def loaded_bus(ecu, rate: float = 8000.0, seed: int = 1) -> list:
+    """The ECU's frames at their own times plus other nodes' frames (random payloads) evenly spaced
+    between them, `rate` frames/s in all, in time order: a log of a fully loaded bus."""
+    import random
+    import can
+    rng = random.Random(seed)
+    t0, t1 = ecu[0].timestamp, ecu[-1].timestamp
+    n = max(0, int((t1 - t0) * rate) - len(ecu))
+    other = [can.Message(timestamp=t0 + (t1 - t0) * i / n, arbitration_id=OTHER_NODE_IDS[i % len(OTHER_NODE_IDS)],
+                         data=bytes(rng.randrange(256) for _ in range(8)), is_extended_id=False)
+             for i in range(n)]
+    return sorted(ecu + other, key=lambda m: m.timestamp)
+
+
 def bench_replay(frames):
     from mcap.writer import Writer
     import json
@@ -73,14 +98,17 @@ def bench_replay(frames):
             w = Writer(fh)
             w.start()
             sid = w.register_schema("s", "jsonschema", b"{}")
+            fid = w.register_channel("/frames", "json", sid)
             cid = w.register_channel("/decoded", "json", sid)
             t0 = time.perf_counter()
             for m in frames:
+                ns = int(m.timestamp * 1e9)
+                w.add_message(fid, ns, json.dumps({"t": m.timestamp, "id": m.arbitration_id,
+                                                   "data": m.data.hex()}).encode(), ns)
                 try:
                     v = db.decode_message(m.arbitration_id, m.data, decode_choices=False)
                 except Exception:
                     continue
-                ns = int(m.timestamp * 1e9)
                 w.add_message(cid, ns, json.dumps({"t": m.timestamp, **{k: float(x) for k, x in v.items()}}).encode(), ns)
             w.finish()
             ref = len(frames) / (time.perf_counter() - t0)
@@ -212,13 +240,20 @@ def run(quick: bool = False) -> list:
     from gateway.recording.jsontext import HAVE_ORJSON
     json_numbers = "orjson" if HAVE_ORJSON else "float.__repr__ (orjson not installed)"
     dec, dec_ref = bench_decode(frames)
-    rep, rep_ref = bench_replay(frames)
+    loaded = loaded_bus(frames)
+    rep, rep_ref = bench_replay(loaded)
+    rep_ecu, _ = bench_replay(frames)
+    log_s = frames[-1].timestamp - frames[0].timestamp
     offered, sent, logged = bench_live(5.0 if quick else 30.0)
     p99, bus_p99, n = bench_latency(100 if quick else 300)
     return [
         Figure("decode_fps", dec, "decode_cantools_fps", dec_ref, f"{len(frames):,} ECU frames"),
         Figure("replay_fps", rep, "replay_cantools_log_fps", rep_ref,
-               f"whole pipeline + MCAP, one core; per-step JSON numbers by {json_numbers}; target >= 50,000"),
+               f"a fully loaded bus ({len(loaded) / log_s:,.0f} frames/s: ECU + other nodes), whole pipeline + MCAP, "
+               f"one core; per-step JSON numbers by {json_numbers}; target >= 50,000"),
+        Figure("replay_ecu_only_fps", rep_ecu, "replay_ecu_only_realtime_factor", rep_ecu * log_s / len(frames),
+               f"the ECU's {len(frames) / log_s:,.0f} frames/s alone: a diagnosis step every "
+               f"{len(frames) / (log_s / 0.02):.1f} frames"),
         Figure("live_sustained_fps", logged / (5.0 if quick else 30.0), "live_offered_fps", offered,
                f"{sent:,} offered, {logged:,} in the log"),
         Figure("live_lost_frames", float(sent - logged), "live_offered_frames", float(sent), "target 0"),

@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 from gateway.codec.e2e import crc8h2f, protect
 from gateway.contract import ECU_MESSAGES, e2e_data_id
 from gateway.pipeline import CollectingSink
-from test_reliability_helpers import (DB, GW_IDS, MSG, engine_faults, feed, frame_key, healthy_frames,
+from test_reliability_helpers import (DB, GW_IDS, MSG, engine_faults, feed, raised, frame_key, healthy_frames,
                                       mcap_round_trip, new_pipeline, steady_frames)
 
 ENGINE_STATES = {"CAUTION", "WARNING"}
@@ -776,3 +776,33 @@ def test_bad_frames_in_a_simulated_cycle_add_no_engine_fault(seed, data):
     assert set(extra) <= {h["event"]["fault"] for h in clean_faults}, f"bad frames raised {extra}"
     assert not {r["health_state"] for r in p.sink.records.get("/apu/health", [])} & ENGINE_STATES - \
         {r["health_state"] for r in clean_faults}
+
+
+@pytest.mark.skipif(not __import__("test_reliability_helpers").sim_available(), reason="sim.scenario not there")
+def test_a_fully_loaded_bus_changes_no_decision_and_loses_no_frame():
+    """The replay benchmark's log: a faulty cycle's ECU traffic with other nodes' frames (ids outside
+    the DBC, random payloads) filling the bus to 8,000 frames/s. The decisions equal those of the
+    ECU's traffic alone, the fault is raised in both, and every frame is kept and counted."""
+    import random
+    from sim.scenario import Scenario, run_scenario
+    ecu = run_scenario(Scenario(duration_s=80.0, seed=7, fault="oil_pressure_drop", onset_s=50.0,
+                                    magnitude=80.0)).frames
+    rng = random.Random(3)
+    t0, t1 = ecu[0].timestamp, ecu[-1].timestamp
+    n = int((t1 - t0) * 8000) - len(ecu)
+    other = [can.Message(timestamp=t0 + (t1 - t0) * i / n, arbitration_id=0x6A0 + i % 16,
+                         data=bytes(rng.randrange(256) for _ in range(8)), is_extended_id=False)
+             for i in range(n)]
+    loaded = sorted(ecu + other, key=lambda m: m.timestamp)
+
+    def health(frames):
+        p = new_pipeline(CollectingSink(topics={"/apu/health", "/gateway/stats"}))
+        feed(p, frames)
+        return p.sink.records["/apu/health"], stats_of(p), [m for m, d in p.sink.frames if d == "rx"]
+
+    alone, s_alone, _ = health(ecu)
+    busy, s_busy, kept = health(loaded)
+    assert raised(alone) and any(h["event"]["fault"] == "oil_pressure_drop" for h in raised(alone))
+    assert busy == alone
+    assert len(kept) == len(loaded) and all(a is b for a, b in zip(kept, loaded))
+    assert s_busy["unknown_ids"] == n and s_busy["decoded"] == s_alone["decoded"]
