@@ -129,7 +129,11 @@ def _named(names, values) -> dict:
 
 
 class Pipeline:
-    def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus"):
+    def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus",
+                 trend: bool = True):
+        """listen_only: transmit nothing (and encode nothing: the frames would go nowhere).
+        trend: run the TrendMonitor (/apu/trend, /apu/forecast); off where nothing reads them
+        (the evaluation scores the diagnosis of single cycles)."""
         self.db = db
         self.config = config
         self._text = RecordText(STATE_NAMES, MEASURED_NAMES, INPUT_NAMES, HYPOTHESES, AUX_NAMES, MODES)
@@ -175,8 +179,9 @@ class Pipeline:
         self._due_min = -math.inf      # earliest deadline of the periodic frames and stats
         self._register_channels()
         # trend records (/apu/trend) and in-run forecasts (/apu/forecast) ride on every step
-        self.trend = TrendMonitor(config, sink)
-        self.observers.append(self.trend.on_step)
+        self.trend = TrendMonitor(config, sink) if trend else None
+        if self.trend is not None:
+            self.observers.append(self.trend.on_step)
 
     # -- setup --------------------------------------------------------------------------------
     @property
@@ -462,6 +467,8 @@ class Pipeline:
     def _send_health(self, t: float) -> list[can.Message]:
         step = self.last_step
         self.next_due["health"] = t + self.periods["health"]
+        if self.listen_only:
+            return []
         if step is None:
             f = self.encoder.health_status(t, self.health_state, "healthy", 0.0, 0, False, self.comm_ok)
         else:
@@ -472,6 +479,8 @@ class Pipeline:
     def _send_dm1(self, t: float) -> list[can.Message]:
         """DM1 with the latched codes: one frame for up to one DTC, J1939-21 BAM for more."""
         self.next_due["dm1"] = t + self.periods["dm1"]
+        if self.listen_only:
+            return []
         occurrences = self.diagnoser.alarms.occurrences
         dtcs, lamps = [], set()
         for fault in self.dm1_codes:
@@ -506,12 +515,13 @@ class Pipeline:
             if self._due("health", t):
                 out.extend(self._send_health(t))
             step = self.last_step
-            if self._due("probs", t) and step is not None:
+            tx = not self.listen_only       # the deadlines still advance: what falls due when is the same
+            if self._due("probs", t) and step is not None and tx:
                 out.extend(self._emit(self.encoder.fault_probabilities(t, step.posterior)))
-            if self._due("est", t) and step is not None:
+            if self._due("est", t) and step is not None and tx:
                 est = dict(zip(step.state_names, step.state.tolist()))
                 out.extend(self._emit(self.encoder.estimates(t, est)))
-            if self._due("heartbeat", t):
+            if self._due("heartbeat", t) and tx:
                 state = "NO_ECU" if not self.comm_ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
                 out.extend(self._emit([self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx,
                                                               self.stats.error_total(), self.stats.clashes)]))
@@ -547,5 +557,6 @@ class Pipeline:
     def finish(self) -> None:
         """End of a replay or a run: the run's trend record and a final stats record."""
         if self.now != -math.inf:
-            self.trend.finish(self.now)
+            if self.trend is not None:
+                self.trend.finish(self.now)
             self._sink.json("/gateway/stats", self.now, self.stats_record(self.now))

@@ -136,7 +136,9 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
     # pipeline would log); its records are collected only for the figures' trace cycles
     topics = {"/apu/measurement", "/apu/estimate", "/apu/posterior"} if traces else set()
     sink = CollectingSink(keep_frames=False, topics=topics)
-    pipe = Pipeline(db, cfg, sink, ts_source="recorded")
+    # listen-only and without the trend monitor: nothing reads the gateway's frames or the trend
+    # records here, and the decisions do not depend on either
+    pipe = Pipeline(db, cfg, sink, ts_source="recorded", listen_only=True, trend=False)
     table1 = Table1Series(estimator_every_n=pipe.estimator_every_n)
     add_step = table1.add_step
     run = ScenarioRun(sc)
