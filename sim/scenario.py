@@ -254,8 +254,7 @@ class ScenarioRun:
                 item = heapq.heappop(heap)
                 yield item[2], item[3]
             if k < n_ticks:
-                for _ in range(sub):
-                    plant.step(dt, o.fuel_cmd_kgh, o.starter_cmd_nm, o.generator_kw, o.bleed_pct, fx)
+                plant.advance(sub, dt, o.fuel_cmd_kgh, o.starter_cmd_nm, o.generator_kw, o.bleed_pct, fx)
         while heap:
             item = heapq.heappop(heap)
             yield item[2], item[3]
