@@ -9,12 +9,16 @@ profile 2 CRC (CRC-8H2F: poly 0x2F, init 0xFF, final xor 0xFF, over bytes 1..n-1
 E2EDataId), computed here from a table built at import (independent of the gateway's own CRC
 code). Both are the ECU's packing prepared once per message instead of cantools' generic
 Message.encode and cantools.autosar.end_to_end.compute_profile2_crc per frame; tests check them
-bit for bit against those two on many random and edge values.
+bit for bit against those two on many random and edge values. Each message's packing is generated
+once as straight-line Python (_packer_source: the per-signal steps unrolled, the CRC table steps
+unrolled); `frame_function` gives the scenario one such call per frame, values as arguments.
 """
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import can
 from cantools.database.conversion import IdentityConversion, LinearConversion
@@ -50,6 +54,13 @@ def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
     return t[crc ^ data_id] ^ 0xFF
 
 
+# can.Message's leading parameters, as frame_values passes them positionally (keyword arguments cost more
+# than the rest of its constructor); checked here so that a python-can that reorders them fails at import
+_MESSAGE_ARGS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
+                 "dlc", "data")
+if tuple(inspect.signature(can.Message).parameters)[:len(_MESSAGE_ARGS)] != _MESSAGE_ARGS:
+    raise ImportError(f"sim.ecu: can.Message's parameters no longer start {_MESSAGE_ARGS}")
+
 # conversion kinds of a packed signal
 _IDENTITY, _LINEAR, _OTHER = 0, 1, 2
 
@@ -68,6 +79,8 @@ class _Msg:
     fields: tuple
     ranges: dict[str, tuple[float, float]]
     counter: int = 0
+    pack: Any = None      # pack(*values in fields order) -> bytearray, compiled by _compile_packer
+    source: str = ""      # its generated source (for reading and debugging)
 
 
 def _field(m, s) -> tuple:
@@ -83,6 +96,52 @@ def _field(m, s) -> tuple:
     lo = float(s.minimum if s.minimum is not None else -1e300)
     hi = float(s.maximum if s.maximum is not None else 1e300)
     return (s.name, s.start, kind, conv.scale, conv.offset, conv.numeric_scaled_to_raw, lo, hi, 1 << s.length)
+
+
+def _unfit(m: _Msg, sig: str, raw) -> None:
+    raise ValueError(f"{m.name}.{sig}: raw value {raw} does not fit the signal")
+
+
+def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str) -> str:
+    """Python source of one message's packing, unrolled: per data signal v_i (physical value, in fields order)
+    clip to [lo_i, hi_i], raw_i by the signal's conversion, range check; then the word (counter and raws,
+    the CRC byte 0), its bytes, and byte 0 = the E2E profile 2 CRC over bytes 1..n-1 and the data id,
+    one table step per byte. Operation for operation what a generic loop over m.fields does, without its
+    per-field tuple unpacking and kind dispatch (which cost most of a frame's encoding)."""
+    vs = [f"v{i}" for i in range(len(m.fields))]
+    lines = [f"def {fn}({', '.join(lead + tuple(vs))}):"]
+    word = [f"c << {m.counter_shift}"]
+    for i, (sig, start, kind, _scale, _offset, _to_raw, _lo, _hi, _limit) in enumerate(m.fields):
+        v = vs[i]
+        lines.append(f"    {v} = lo{i} if {v} < lo{i} else (hi{i} if {v} > hi{i} else {v})")
+        if kind == _IDENTITY:
+            lines.append(f"    r{i} = round({v})")
+        elif kind == _LINEAR:
+            lines.append(f"    r{i} = round(({v} - offset{i}) / scale{i})")
+        else:
+            lines.append(f"    r{i} = to_raw{i}({v})")
+        lines.append(f"    if not 0 <= r{i} < limit{i}:")
+        lines.append(f"        unfit(m, {sig!r}, r{i})")
+        word.append(f"r{i} << {start}")
+    lines.append("    c = m.counter")
+    lines.append("    m.counter = (c + 1) & 0x0F")
+    lines.append(f"    data = bytearray(({' | '.join(word)}).to_bytes({m.length}, 'little'))")
+    if m.data_id is not None:
+        lines.append("    crc = T[0xFF ^ data[1]]")
+        lines.extend(f"    crc = T[crc ^ data[{b}]]" for b in range(2, m.length))
+        lines.append(f"    data[0] = T[crc ^ {m.data_id}] ^ 0xFF")
+    lines.append(f"    return {ret}")
+    return "\n".join(lines) + "\n"
+
+
+def _compile(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, **names: Any) -> tuple[Callable, str]:
+    ns: dict[str, Any] = {"T": CRC8H2F_TABLE, "m": m, "unfit": _unfit, "round": round, "bytearray": bytearray, **names}
+    for i, (_sig, _start, _kind, scale, offset, to_raw, lo, hi, limit) in enumerate(m.fields):
+        ns.update({f"lo{i}": lo, f"hi{i}": hi, f"scale{i}": scale, f"offset{i}": offset, f"to_raw{i}": to_raw,
+                   f"limit{i}": limit})
+    src = _packer_source(m, fn, lead, ret)
+    exec(compile(src, f"<sim.ecu packer {m.name}>", "exec"), ns)   # noqa: S102 (our own generated source)
+    return ns[fn], src
 
 
 class EcuFrameEncoder:
@@ -107,6 +166,8 @@ class EcuFrameEncoder:
             self.msgs[name] = _Msg(name, m.frame_id, m.is_extended_frame, m.length, max(1, round(period / TICK_S)),
                                    i * 0.001, data_id, sigs["Counter"].start, fields,
                                    {f[0]: (f[6], f[7]) for f in fields})
+            msg = self.msgs[name]
+            msg.pack, msg.source = _compile(msg, "pack", (), "data")
         self.names = tuple(self.msgs)
 
     def due(self, k: int) -> list[str]:
@@ -116,28 +177,23 @@ class EcuFrameEncoder:
         """The frame's data bytes for physical `values` (every data signal of the message)."""
         return bytes(self._payload(self.msgs[name], values))
 
+    def signal_names(self, name: str) -> tuple[str, ...]:
+        """The message's data signals in packing order: the order `frame_values` takes their values in."""
+        return tuple(f[0] for f in self.msgs[name].fields)
+
     def _payload(self, m: _Msg, values: dict[str, float]) -> bytearray:
-        word = m.counter << m.counter_shift      # the CRC signal is 0 until the CRC is written
-        for sig, start, kind, scale, offset, to_raw, lo, hi, limit in m.fields:
-            v = values[sig]
-            v = lo if v < lo else (hi if v > hi else v)
-            if kind == _IDENTITY:
-                raw = round(v)
-            elif kind == _LINEAR:
-                raw = round((v - offset) / scale)
-            else:
-                raw = to_raw(v)
-            if not 0 <= raw < limit:
-                raise ValueError(f"{m.name}.{sig}: raw value {raw} does not fit the signal")
-            word |= raw << start
-        m.counter = (m.counter + 1) & 0x0F
-        data = bytearray(word.to_bytes(m.length, "little"))
-        if m.data_id is not None:
-            data[0] = profile2_crc(data, m.data_id)
-        return data
+        return m.pack(*[values[f[0]] for f in m.fields])
 
     def frame(self, name: str, t: float, values: dict[str, float]) -> can.Message:
         m = self.msgs[name]
-        # a bytearray: can.Message keeps it as its data instead of copying
-        return can.Message(timestamp=t, arbitration_id=m.frame_id, is_extended_id=m.is_extended,
-                           data=self._payload(m, values), channel=self.channel)
+        # positional, in _MESSAGE_ARGS order. A bytearray: can.Message keeps it as its data instead of copying
+        return can.Message(t, m.frame_id, m.is_extended, False, False, self.channel, None, self._payload(m, values))
+
+    def frame_function(self, name: str) -> Callable[..., can.Message]:
+        """f(t, *values) -> the frame of message `name` at time t for its data signals' values in packing
+        order (signal_names), on the encoder's channel as of now: the per-frame path of a scenario (one
+        call, no dict of values), the same frames as frame(). It advances the same counter as frame()."""
+        m = self.msgs[name]
+        f, _src = _compile(m, "frame", ("t",), "Message(t, frame_id, is_extended, False, False, channel, None, data)",
+                           Message=can.Message, frame_id=m.frame_id, is_extended=m.is_extended, channel=self.channel)
+        return f

@@ -188,52 +188,88 @@ class ScenarioRun:
             "inlet_temp": n_ticks // per["APU_Ambient"] + 1, "ambient_pressure": n_ticks // per["APU_Ambient"] + 1,
         }
         sensors = SensorBank(apu_type, counts, rs["noise"], sc.noise_scale, spec)
+        # Sensor.reader: a noise-only channel reads through a C-level next() (same readings as read())
         rd_speed, rd_egt, rd_fuel, rd_oil_p, rd_oil_t, rd_vib, rd_inlet, rd_amb = (
-            sensors.sensors[n].read for n in ("rotor_speed", "egt", "fuel_flow", "oil_pressure", "oil_temp",
-                                              "vibration", "inlet_temp", "ambient_pressure"))
-        frame = enc.frame
+            sensors.sensors[n].reader() for n in ("rotor_speed", "egt", "fuel_flow", "oil_pressure", "oil_temp",
+                                                  "vibration", "inlet_temp", "ambient_pressure"))
+        # Each message's readings go to the encoder as a tuple in its packing order (no dict per frame);
+        # the order the tuples below are written in is checked against the DBC here.
+        layout = {"APU_EngineData1": ("RotorSpeed", "EGT", "FuelFlow"),
+                  "APU_EngineData2": ("OilPressure", "OilTemp", "Vibration"),
+                  "APU_Control": ("Mode", "StarterOn", "SpeedSetpoint", "FuelCommand", "GeneratorLoad", "BleedDemand"),
+                  "APU_Ambient": ("InletTemp", "AmbientPressure")}
+        code = {}
+        for i, (name, sigs) in enumerate(layout.items()):
+            if name not in enc.msgs or enc.signal_names(name) != sigs:
+                raise ValueError(f"{name}: the bench ECU fills the signals {sigs}, the DBC has "
+                                 f"{enc.signal_names(name) if name in enc.msgs else 'no such message'}")
+            code[name] = i
+        if set(enc.names) != set(layout):
+            raise ValueError(f"the bench ECU sends {tuple(layout)}, the encoder has {enc.names}")
+        ED1, ED2, CTL = code["APU_EngineData1"], code["APU_EngineData2"], code["APU_Control"]
+        frame_fn = {n: enc.frame_function(n) for n in enc.names}   # f(t, *values) -> can.Message
         offsets = {n: m.offset_s for n, m in enc.msgs.items()}
         sub = int(round(TICK_S / sc.plant_dt_s))
         dt = sc.plant_dt_s
         rated = plant.rated_rpm
         fuel_full = float(apu_type["ecu"]["fuel_command_full_kgh"])
+        inlet_k, amb_kpa = prof.inlet_temp_k, prof.ambient_pressure_kpa
         jitter = sc.jitter_ms / 1000.0
         jit_rng, drop_rng = rs["jitter"], rs["drop"]
         jit_clip = 3.0 * jitter
         drop = sc.drop_rate
+        drop_random = drop_rng.random
         last_ts = {n: -math.inf for n in enc.names}
         heap: list[tuple[float, int, str, Any]] = []
         seq = 0
         s = plant.state
         t0 = sc.t0
         is_hung = spec is not None and spec.name == "hung_start"
-        due_tab = {k: enc.due(k) for k in range(max(per.values()) * 10)}   # periods divide this
-        cyc = max(per.values()) * 10
+        level_of = spec.level if spec is not None else None
+        effects = pf.effects
+        tick = ctrl.tick
+        advance = plant.advance
+        # Without jitter the heap's order is known beforehand: a tick's frames go out in schedule order at
+        # tt + offset (offsets non-decreasing in that order, all < TICK_S), and every item is popped within
+        # its tick. So yield directly: the frames at offset 0 (timestamp == tt, pushed before the truth),
+        # the truth, then the later frames -- the (timestamp, seq) order the heap gives. Checked to hold
+        # exactly in floating point: offsets 0 or >= 1e-6 (|tt| < 1e9: an ulp < 1.2e-7, so tt + offset > tt
+        # and tt + offset < tt + TICK_S), else the heap is used.
+        offs = [offsets[n] for n in enc.names]
+        direct = (not jitter and abs(t0) + sc.duration_s + 1.0 < 1e9
+                  and all(o == 0.0 or 1e-6 <= o <= TICK_S / 2 for o in offs)
+                  and all(a <= b for a, b in zip(offs, offs[1:])))
+        late: list[can.Message] = []
+        cyc = max(per.values()) * 10   # periods divide this
+        # per tick of the cycle: the messages due, each (code, frame function, offset, at offset 0, name)
+        due_tab = [tuple((code[n], frame_fn[n], offsets[n], offsets[n] == 0.0, n) for n in enc.due(k))
+                   for k in range(cyc)]
         for k in range(n_ticks + 1):
             t = k * TICK_S
-            o = ctrl.tick(t, s.s_speed)
+            o = tick(t, s.s_speed)
             if is_hung:
                 level = 1.0 if ctrl.start_complete_s is None else 0.0
             else:
-                level = spec.level(t) if spec is not None else 0.0
-            fx = pf.effects(level)
+                level = level_of(t) if level_of is not None else 0.0
+            fx = effects(level)
             tt = t0 + t
-            for name in due_tab[k % cyc]:
-                if name == "APU_EngineData1":
-                    vals = {"RotorSpeed": rd_speed(s.s_speed * rated, t), "EGT": rd_egt(s.s_egt, t),
-                            "FuelFlow": rd_fuel(s.s_fuel_flow, t)}
-                elif name == "APU_EngineData2":
-                    vals = {"OilPressure": rd_oil_p(s.s_oil_pressure, t),
-                            "OilTemp": rd_oil_t(s.s_oil_temp, t), "Vibration": rd_vib(s.vibration, t)}
-                elif name == "APU_Control":
-                    vals = {"Mode": o.mode, "StarterOn": 1 if o.starter_on else 0, "SpeedSetpoint": o.speed_setpoint_rpm,
-                            "FuelCommand": o.fuel_cmd_kgh / fuel_full * 100.0, "GeneratorLoad": o.generator_kw,
-                            "BleedDemand": o.bleed_pct}
+            for c, frame, off, first, name in due_tab[k % cyc]:
+                if c == ED1:
+                    msg = frame(tt + off, rd_speed(s.s_speed * rated, t), rd_egt(s.s_egt, t), rd_fuel(s.s_fuel_flow, t))
+                elif c == ED2:
+                    msg = frame(tt + off, rd_oil_p(s.s_oil_pressure, t), rd_oil_t(s.s_oil_temp, t), rd_vib(s.vibration, t))
+                elif c == CTL:
+                    msg = frame(tt + off, o.mode, 1 if o.starter_on else 0, o.speed_setpoint_rpm,
+                                o.fuel_cmd_kgh / fuel_full * 100.0, o.generator_kw, o.bleed_pct)
                 else:
-                    vals = {"InletTemp": rd_inlet(prof.inlet_temp_k, t),
-                            "AmbientPressure": rd_amb(prof.ambient_pressure_kpa, t)}
-                msg = frame(name, tt + offsets[name], vals)
-                if drop and drop_rng.random() < drop:
+                    msg = frame(tt + off, rd_inlet(inlet_k, t), rd_amb(amb_kpa, t))
+                if drop and drop_random() < drop:
+                    continue
+                if direct:
+                    if first:
+                        yield "frame", msg
+                    else:
+                        late.append(msg)
                     continue
                 if jitter:
                     j = float(jit_rng.normal(0.0, jitter))
@@ -247,14 +283,20 @@ class ScenarioRun:
             truth = {"t": tt, "rotor_speed": s.n * rated, "egt": s.egt, "oil_pressure": s.oil_pressure,
                      "fuel_flow": s.fuel_flow, "vibration": s.vibration, "oil_temp": s.oil_temp,
                      "fault_level": level, "mode": o.mode}
-            heapq.heappush(heap, (tt, seq, "truth", truth))
-            seq += 1
-            horizon = tt + TICK_S - jit_clip
-            while heap and heap[0][0] < horizon:
-                item = heapq.heappop(heap)
-                yield item[2], item[3]
+            if direct:
+                yield "truth", truth
+                for msg in late:
+                    yield "frame", msg
+                late.clear()
+            else:
+                heapq.heappush(heap, (tt, seq, "truth", truth))
+                seq += 1
+                horizon = tt + TICK_S - jit_clip
+                while heap and heap[0][0] < horizon:
+                    item = heapq.heappop(heap)
+                    yield item[2], item[3]
             if k < n_ticks:
-                plant.advance(sub, dt, o.fuel_cmd_kgh, o.starter_cmd_nm, o.generator_kw, o.bleed_pct, fx)
+                advance(sub, dt, o.fuel_cmd_kgh, o.starter_cmd_nm, o.generator_kw, o.bleed_pct, fx)
         while heap:
             item = heapq.heappop(heap)
             yield item[2], item[3]

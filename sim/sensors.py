@@ -11,6 +11,9 @@ row (820 rpm, 12.4 K, 18.7 kPa) with the outliers included.
 
 from __future__ import annotations
 
+import itertools
+from typing import Callable
+
 import numpy as np
 
 from sim.faults import FaultSpec
@@ -63,6 +66,16 @@ class Sensor:
                 return self.frozen
             r += f.magnitude * self.fault_sigma * f.level(t)
         return r
+
+    def reader(self) -> Callable[[float, float], float]:
+        """A callable (value, t) -> the reading `read` would give; it takes the channel over from here
+        (mix no read() calls with it). Without a fault on this channel: value + the next noise sample
+        (then 0.0, as read() adds once the drawn samples are used up), taken by the C-level next() of
+        an iterator instead of read()'s index and fault checks (the per-frame hot path of a scenario)."""
+        if self.fault is not None:
+            return self.read
+        nxt = itertools.chain(self.noise[self.i:], itertools.repeat(0.0)).__next__
+        return lambda value, t: value + nxt()
 
 
 class SensorBank:
