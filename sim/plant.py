@@ -179,6 +179,7 @@ class ApuPlant:
         s.egt = s.s_egt = self.inlet_temp_k
         s.oil_temp = s.s_oil_temp = self.inlet_temp_k - 273.15
         self._alpha_cache: dict[float, tuple[float, ...]] = {}
+        self._advance = self._make_advance()
 
     # ----------------------------------------------------------------- references
     def full_power_fuel_kgh(self, generator_kw: float | None = None, bleed_pct: float = 100.0) -> float:
@@ -217,16 +218,25 @@ class ApuPlant:
 
     def advance(self, steps: int, dt: float, fuel_cmd_kgh: float, starter_cmd_nm: float, generator_kw: float,
                 bleed_pct: float, fx: FaultEffects = HEALTHY) -> PlantState:
-        """`steps` steps of dt (s) with the ECU's commands and the fault effects held; returns the (mutated) state.
+        """`steps` steps of dt (s) with the ECU's commands and the fault effects held; returns the (mutated) state."""
+        return self._advance(steps, dt, fuel_cmd_kgh, starter_cmd_nm, generator_kw, bleed_pct, fx)
+
+    def advancer(self):
+        """The function behind `advance` (same arguments), to call without the method's extra call."""
+        return self._advance
+
+    def _make_advance(self):
+        """Build `advance` as a closure over this plant's parameters (fixed once the plant is built).
 
         The same arithmetic as `steps` calls of one step, operation for operation (same rounding), but with
-        the parameters, the fault effects and the state in local variables for the whole call (the scenario
-        runs the plant's sub-steps of one ECU tick through one call: attribute look-ups were most of the cost).
-        Only terms that are constant over the call are hoisted, and only where they were already evaluated
-        first (a left operand of the expression they are in), so no rounding changes.
+        the parameters bound once (closure variables), and the fault effects and the state in local variables
+        for the whole call (the scenario runs the plant's sub-steps of one ECU tick through one call:
+        attribute look-ups were most of the cost). Only terms that are constant over the call are hoisted,
+        and only where they were already evaluated first (a left operand of the expression they are in),
+        so no rounding changes.
         """
-        s = self.state
-        a_valve, a_egt, a_op, a_ot, a_vib, a_sn, a_se, a_sp, a_sf, a_st = self._alphas(dt)
+        alpha_cache = self._alpha_cache
+        alphas = self._alphas
         exp, tanh, sqrt = math.exp, math.tanh, math.sqrt
         dens, theta, delta = self.density, self.theta, self.delta
         bump_n, bump_w, bump = self.bump_n, self.bump_w, self.bump
@@ -236,89 +246,98 @@ class ApuPlant:
         t_coul, t_visc, m100 = self.t_coul, self.t_visc, self.m100
         inlet, egt_a, egt_b, wf_full = self.inlet_temp_k, self.egt_a, self.egt_b, self.wf_full
         oil_off, oil_rn, oil_p0, oil_k, oil_visc = self.oil_off, self.oil_rn, self.oil_p0, self.oil_k, self.oil_visc
-        vib_nc, vib_u = self.vib_nc, self.vib_u
-        # constant over the call (each was the first-evaluated sub-expression of its term)
+        vib_nc, vib_u, vib0 = self.vib_nc, self.vib_u, self.vib0
+        tc100, tb100, eta_gen, oil_rl, work = self.tc100, self.tb100, self.eta_gen, self.oil_rl, self.work
+        hung_turbine = self.hung_turbine
+        # constant (each was the first-evaluated sub-expression of its term)
         work_pow = self.work_exp - 1.0
         bump_wh = 1.5 * bump_w
         zeta2 = 2.0 * self.vib_zeta
         inlet_c = inlet - 273.15
-        meter = 1.0 + fx.metering_error
-        m_hung = fx.starter_loss
-        hung_turbine = self.hung_turbine
-        st_keep = 1.0 - m_hung
-        eff_work = fx.turbine_efficiency * self.work
-        drag_coef = self.tc100 + self.tb100 * bleed_pct * 0.01
-        gen_w = generator_kw * 1e3
-        eta_gen = self.eta_gen
-        oil_load = self.oil_rl * generator_kw
-        egt_excess, oil_rise, oil_drop = fx.egt_excess_k, fx.oil_temp_rise_degc, fx.oil_drop_kpa
-        vib_base = self.vib0 + fx.vibration_excess_mm_s
-        n, valve, egt, oil_t, oil_p, vib = s.n, s.valve, s.egt, s.oil_temp, s.oil_pressure, s.vibration
-        s_speed, s_egt, s_oil_p, s_fuel, s_oil_t = s.s_speed, s.s_egt, s.s_oil_pressure, s.s_fuel_flow, s.s_oil_temp
-        wf, t_st = s.fuel_flow, s.starter_torque
-        for _ in range(steps):
-            ne = n if n > 0.05 else 0.05
-            # fuel metering valve (actuator lag) and the metering fault
-            valve = valve + a_valve * (fuel_cmd_kgh - valve)
-            if valve < 0.0:
-                valve = 0.0
-            wf = valve * meter
-            wf_kgs = wf / 3600.0
-            # torques
-            g_hung = 0.0
-            if m_hung:  # light-off torque lost where the start has least margin (around the drag bump)
-                xh = (n - bump_n) / bump_wh
-                g_hung = hung_turbine * exp(-xh * xh)
-            eta_c = 1.0 - comb_c0 * exp(-n / comb_c1)
-            t_turb = (eff_work * ne ** work_pow * eta_c
-                      * (1.0 - m_hung * g_hung) * wf_kgs * lhv / omega100)
-            omega = omega100 * ne
-            t_st = starter_cmd_nm
-            if t_st > 0.0:
-                lim = st_pmax / omega
-                if lim > st_tmax:
-                    lim = st_tmax
-                if t_st > lim:
-                    t_st = lim
-                t_st *= st_keep
-            else:
-                t_st = 0.0
-            n2 = n * n
-            x = (n - bump_n) / bump_w
-            t_drag = (drag_coef * n2 + (bump * exp(-x * x) if x * x < 16.0 else 0.0)) * dens
-            t_gen = gen_w / (eta_gen * omega) if generator_kw > 0.0 else 0.0
-            t_fric = t_coul * tanh(n / 0.005) + t_visc * n
-            n_new = n + dt * (t_turb + t_st - t_drag - t_gen - t_fric) / j_omega
-            if n_new < 0.0:
-                n_new = 0.0
-            # EGT
-            m_air = m100 * ne * delta / theta
-            egt_ss = (inlet + egt_b * n2 * theta + egt_a * wf_kgs / m_air
-                      + egt_excess * wf / wf_full)
-            egt = egt + a_egt * (egt_ss - egt)
-            # oil
-            oil_t_ss = (inlet_c + oil_off * (n * 10.0 if n < 0.1 else 1.0)
-                        + oil_rn * n + oil_load + oil_rise)
-            oil_t = oil_t + a_ot * (oil_t_ss - oil_t)
-            p_ss = ((oil_p0 * (1.0 - exp(-n / 0.05)) + oil_k * n2) * (1.0 - oil_visc * (oil_t - 60.0))
-                    - oil_drop * n2)
-            if p_ss < 0.0:
-                p_ss = 0.0
-            oil_p = oil_p + a_op * (p_ss - oil_p)
-            # vibration: balanced-rotor term + imbalance through the first critical speed + fault
-            r = n / vib_nc
-            amp = 1.0 / sqrt((1.0 - r * r) ** 2 + (zeta2 * r) ** 2)
-            vib_ss = vib_base * n2 + vib_u * n2 * amp
-            vib = vib + a_vib * (vib_ss - vib)
-            n = n_new
-            # the ECU's sensor front ends
-            s_speed += a_sn * (n - s_speed)
-            s_egt += a_se * (egt - s_egt)
-            s_oil_p += a_sp * (oil_p - s_oil_p)
-            s_fuel += a_sf * (wf - s_fuel)
-            s_oil_t += a_st * (oil_t - s_oil_t)
-        s.n, s.valve, s.fuel_flow, s.egt, s.oil_temp, s.oil_pressure, s.vibration = (
-            n, valve, wf, egt, oil_t, oil_p, vib)
-        s.starter_torque = t_st
-        s.s_speed, s.s_egt, s.s_oil_pressure, s.s_fuel_flow, s.s_oil_temp = s_speed, s_egt, s_oil_p, s_fuel, s_oil_t
-        return s
+
+        def advance(steps: int, dt: float, fuel_cmd_kgh: float, starter_cmd_nm: float, generator_kw: float,
+                    bleed_pct: float, fx: FaultEffects = HEALTHY) -> PlantState:
+            s = self.state
+            a = alpha_cache.get(dt)
+            a_valve, a_egt, a_op, a_ot, a_vib, a_sn, a_se, a_sp, a_sf, a_st = a if a is not None else alphas(dt)
+            # constant over the call (each was the first-evaluated sub-expression of its term)
+            meter = 1.0 + fx.metering_error
+            m_hung = fx.starter_loss
+            st_keep = 1.0 - m_hung
+            eff_work = fx.turbine_efficiency * work
+            drag_coef = tc100 + tb100 * bleed_pct * 0.01
+            gen_w = generator_kw * 1e3
+            oil_load = oil_rl * generator_kw
+            egt_excess, oil_rise, oil_drop = fx.egt_excess_k, fx.oil_temp_rise_degc, fx.oil_drop_kpa
+            vib_base = vib0 + fx.vibration_excess_mm_s
+            n, valve, egt, oil_t, oil_p, vib = s.n, s.valve, s.egt, s.oil_temp, s.oil_pressure, s.vibration
+            s_speed, s_egt, s_oil_p, s_fuel, s_oil_t = s.s_speed, s.s_egt, s.s_oil_pressure, s.s_fuel_flow, s.s_oil_temp
+            wf, t_st = s.fuel_flow, s.starter_torque
+            for _ in range(steps):
+                ne = n if n > 0.05 else 0.05
+                # fuel metering valve (actuator lag) and the metering fault
+                valve = valve + a_valve * (fuel_cmd_kgh - valve)
+                if valve < 0.0:
+                    valve = 0.0
+                wf = valve * meter
+                wf_kgs = wf / 3600.0
+                # torques
+                g_hung = 0.0
+                if m_hung:  # light-off torque lost where the start has least margin (around the drag bump)
+                    xh = (n - bump_n) / bump_wh
+                    g_hung = hung_turbine * exp(-xh * xh)
+                eta_c = 1.0 - comb_c0 * exp(-n / comb_c1)
+                t_turb = (eff_work * ne ** work_pow * eta_c
+                          * (1.0 - m_hung * g_hung) * wf_kgs * lhv / omega100)
+                omega = omega100 * ne
+                t_st = starter_cmd_nm
+                if t_st > 0.0:
+                    lim = st_pmax / omega
+                    if lim > st_tmax:
+                        lim = st_tmax
+                    if t_st > lim:
+                        t_st = lim
+                    t_st *= st_keep
+                else:
+                    t_st = 0.0
+                n2 = n * n
+                x = (n - bump_n) / bump_w
+                t_drag = (drag_coef * n2 + (bump * exp(-x * x) if x * x < 16.0 else 0.0)) * dens
+                t_gen = gen_w / (eta_gen * omega) if generator_kw > 0.0 else 0.0
+                t_fric = t_coul * tanh(n / 0.005) + t_visc * n
+                n_new = n + dt * (t_turb + t_st - t_drag - t_gen - t_fric) / j_omega
+                if n_new < 0.0:
+                    n_new = 0.0
+                # EGT
+                m_air = m100 * ne * delta / theta
+                egt_ss = (inlet + egt_b * n2 * theta + egt_a * wf_kgs / m_air
+                          + egt_excess * wf / wf_full)
+                egt = egt + a_egt * (egt_ss - egt)
+                # oil
+                oil_t_ss = (inlet_c + oil_off * (n * 10.0 if n < 0.1 else 1.0)
+                            + oil_rn * n + oil_load + oil_rise)
+                oil_t = oil_t + a_ot * (oil_t_ss - oil_t)
+                p_ss = ((oil_p0 * (1.0 - exp(-n / 0.05)) + oil_k * n2) * (1.0 - oil_visc * (oil_t - 60.0))
+                        - oil_drop * n2)
+                if p_ss < 0.0:
+                    p_ss = 0.0
+                oil_p = oil_p + a_op * (p_ss - oil_p)
+                # vibration: balanced-rotor term + imbalance through the first critical speed + fault
+                r = n / vib_nc
+                amp = 1.0 / sqrt((1.0 - r * r) ** 2 + (zeta2 * r) ** 2)
+                vib_ss = vib_base * n2 + vib_u * n2 * amp
+                vib = vib + a_vib * (vib_ss - vib)
+                n = n_new
+                # the ECU's sensor front ends
+                s_speed += a_sn * (n - s_speed)
+                s_egt += a_se * (egt - s_egt)
+                s_oil_p += a_sp * (oil_p - s_oil_p)
+                s_fuel += a_sf * (wf - s_fuel)
+                s_oil_t += a_st * (oil_t - s_oil_t)
+            s.n, s.valve, s.fuel_flow, s.egt, s.oil_temp, s.oil_pressure, s.vibration = (
+                n, valve, wf, egt, oil_t, oil_p, vib)
+            s.starter_torque = t_st
+            s.s_speed, s.s_egt, s.s_oil_pressure, s.s_fuel_flow, s.s_oil_temp = s_speed, s_egt, s_oil_p, s_fuel, s_oil_t
+            return s
+
+        return advance

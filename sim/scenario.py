@@ -228,7 +228,7 @@ class ScenarioRun:
         level_of = spec.level if spec is not None else None
         effects = pf.effects
         tick = ctrl.tick
-        advance = plant.advance
+        advance = plant.advancer()
         # Without jitter the heap's order is known beforehand: a tick's frames go out in schedule order at
         # tt + offset (offsets non-decreasing in that order, all < TICK_S), and every item is popped within
         # its tick. So yield directly: the frames at offset 0 (timestamp == tt, pushed before the truth),
