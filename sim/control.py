@@ -108,14 +108,21 @@ class EngineControl:
         return self.plateaus[max(i, 0)]
 
     def tick(self, t: float, n: float) -> ControlOutput:
-        dt = 0.01 if self.t_prev is None else t - self.t_prev
+        # Runs every 10 ms: state read once into locals and written back once, min/max of two floats as
+        # conditional expressions giving the same value (min(1.0, x) is x if x < 1.0 else 1.0, and so on)
+        t_prev = self.t_prev
+        dt = 0.01 if t_prev is None else t - t_prev
         self.t_prev = t
         if dt > 0:
-            self.ndot += (((n - self.n_prev) / dt) - self.ndot) * min(1.0, dt / 0.2)
+            r = dt / 0.2
+            self.ndot += (((n - self.n_prev) / dt) - self.ndot) * (r if r < 1.0 else 1.0)
         self.n_prev = n
         o = self.out
         p = self.profile
-        rpm = n * self.rated
+        rated = self.rated
+        rpm = n * rated
+        available_at = self.available_at
+        starter_on = self.starter_on
         if n >= self.avail_speed and self.start_complete_s is None:
             self.start_complete_s = t
         if n > self.overspeed:
@@ -125,43 +132,46 @@ class EngineControl:
         if shutdown:
             sp = 0.0
             mode = SHUTDOWN if n > 0.05 else OFF
-            self.starter_on = False
-        elif self.available_at is None:
+            starter_on = self.starter_on = False
+        elif available_at is None:
             sp = self._setpoint(t)
-            if self.starter_on and (n >= self.cut_speed or t >= self.cut_time):
-                self.starter_on = False
-            mode = START if self.starter_on else ACCEL
+            if starter_on and (n >= self.cut_speed or t >= self.cut_time):
+                starter_on = self.starter_on = False
+            mode = START if starter_on else ACCEL
             if n >= self.avail_speed:
                 if self.above_since is None:
                     self.above_since = t
                 if t - self.above_since >= self.avail_delay:
-                    self.available_at = t
+                    available_at = self.available_at = t
             else:
                 self.above_since = None
         else:
             sp = self.plateaus[-1]
             mode = RUN
         gen_kw, bleed = 0.0, 0.0
-        if self.available_at is not None and not shutdown:
+        if available_at is not None and not shutdown:
             if p.cooldown_at_s is not None and t >= p.cooldown_at_s:
                 mode = COOLDOWN
             else:
                 gen_kw, bleed = p.demand(t)
                 mode = LOAD if (gen_kw > 0.0 or bleed > 0.0) else RUN
         # ---- reference (rate limited)
+        ref = self.ref
         step = self.ref_rate * dt
-        if sp > self.ref + step:
-            self.ref += step
-        elif sp < self.ref - step:
-            self.ref -= step
+        if sp > ref + step:
+            ref += step
+        elif sp < ref - step:
+            ref -= step
         else:
-            self.ref = sp
+            ref = sp
+        self.ref = ref
         # ---- starter
         starter_nm = 0.0
-        if self.starter_on and not shutdown:
-            if not self.lit:
+        lit = self.lit
+        if starter_on and not shutdown:
+            if not lit:
                 # start converter in speed mode, clamped to its (nominal) torque-speed limit
-                e_n = (self.ref - rpm) / self.rated
+                e_n = (ref - rpm) / rated
                 u_max = min(self.st_tmax, self.st_pmax / (self.omega100 * max(n, 0.05)))
                 u = self.crank_kp * e_n + self.crank_integ
                 if 0.0 < u < u_max or (u <= 0.0 < e_n) or (u >= u_max and e_n < 0.0):
@@ -172,38 +182,41 @@ class EngineControl:
         # ---- fuel
         fuel = 0.0
         if not shutdown:
-            if not self.lit and t >= self.light_off_s:
-                self.lit = True
-                self.integ = self.light_off_fuel * self.dens
-            if self.lit:
-                e_rpm = self.ref - rpm
-                lo = self.min_fuel * self.dens
-                hi = self.accel_limit(n) * self.dens * self.trim
-                u = self.kp * e_rpm + self.integ
+            dens = self.dens
+            if not lit and t >= self.light_off_s:
+                lit = self.lit = True
+                self.integ = self.light_off_fuel * dens
+            if lit:
+                kp, ki, integ = self.kp, self.ki, self.integ
+                e_rpm = ref - rpm
+                lo = self.min_fuel * dens
+                hi = self.accel_limit(n) * dens * self.trim
+                u = kp * e_rpm + integ
                 if u > hi:
                     fuel = hi
                     if e_rpm < 0:
-                        self.integ += self.ki * e_rpm * dt
+                        integ += ki * e_rpm * dt
                     else:
-                        self.integ = hi - self.kp * e_rpm
+                        integ = hi - kp * e_rpm
                     # hung-start logic: enrich the start fuel limit while the start is stalled
-                    if self.available_at is None and n < 0.9 and self.ndot < self.stall_rate:
+                    if available_at is None and n < 0.9 and self.ndot < self.stall_rate:
                         self.trim = min(self.trim_max, self.trim + self.trim_rate * dt)
                 elif u < lo:
                     fuel = lo
                     if e_rpm > 0:
-                        self.integ += self.ki * e_rpm * dt
+                        integ += ki * e_rpm * dt
                     else:
-                        self.integ = lo - self.kp * e_rpm
+                        integ = lo - kp * e_rpm
                 else:
                     fuel = u
-                    self.integ += self.ki * e_rpm * dt
+                    integ += ki * e_rpm * dt
+                self.integ = integ
         else:
             self.lit = False
         o.mode = mode
         o.speed_setpoint_rpm = sp
         o.fuel_cmd_kgh = fuel
-        o.starter_on = self.starter_on and not shutdown
+        o.starter_on = starter_on and not shutdown
         o.starter_cmd_nm = starter_nm
         o.generator_kw = gen_kw
         o.bleed_pct = bleed
