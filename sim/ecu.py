@@ -10,17 +10,19 @@ E2EDataId), computed here from a table built at import (independent of the gatew
 code). Both are the ECU's packing prepared once per message instead of cantools' generic
 Message.encode and cantools.autosar.end_to_end.compute_profile2_crc per frame; tests check them
 bit for bit against those two on many random and edge values. Each message's packing is generated
-once as straight-line Python (_packer_source: the per-signal steps unrolled, the CRC table steps
-unrolled); `frame_function` gives the scenario one such call per frame, values as arguments.
+once as straight-line Python (_packer_source: the per-signal steps unrolled, the CRC from per-signal
+tables by its linearity); `frame_function` gives the scenario one such call per frame, values as arguments.
 """
 
 from __future__ import annotations
 
+import functools
 import inspect
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import can
+import numpy as np
 from cantools.database.conversion import IdentityConversion, LinearConversion
 
 from gateway.contract import ECU_MESSAGES, cycle_time_s, e2e_data_id, load_database
@@ -52,6 +54,44 @@ def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
     for b in payload[1:]:
         crc = t[crc ^ b]
     return t[crc ^ data_id] ^ 0xFF
+
+
+# The CRC in the generated packers, by its linearity: over GF(2) the profile 2 CRC of a frame is
+#     crc = K ^ L(byte 1) ^ ... ^ L(byte n-1),   K = profile2_crc(all-zero payload, data id)
+# with L the zero-init, no-xorout CRC register's response to one byte at its position (the CRC-8H2F table
+# is linear: T[a ^ b] = T[a] ^ T[b]). Summing L over the bytes a signal spans gives the signal's own table,
+# crc = K ^ CNT[counter] ^ S_1[raw_1] ^ ... : a few lookups per frame instead of a step per byte.
+@functools.lru_cache(maxsize=None)
+def _crc_byte_responses(length: int) -> tuple[np.ndarray, ...]:
+    """R[p][b] = the zero-init CRC register, over bytes 1..length-1 and then the data id, for a payload that
+    is 0 but for byte b at position p (R[0] all 0: byte 0 is the CRC's own, outside the CRC)."""
+    t = CRC8H2F_TABLE
+    out = [np.zeros(256, np.uint8)]
+    for p in range(1, length):
+        resp = np.zeros(256, np.uint8)
+        for b in range(256):
+            crc = 0
+            for q in range(1, length):
+                crc = t[crc ^ (b if q == p else 0)]
+            resp[b] = t[crc]          # the data id's step (its own part is in K)
+        out.append(resp)
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=None)
+def _crc_signal_table(length: int, start: int, width: int) -> bytes:
+    """S[raw] = the CRC's response to raw << start alone (bits in byte 0 do not count), raw < 2**width."""
+    resp = _crc_byte_responses(length)
+    raw = np.arange(1 << width, dtype=np.uint64)
+    acc = np.zeros(1 << width, np.uint8)
+    for p in range(max(1, start // 8), min(length, (start + width - 1) // 8 + 1)):
+        acc ^= resp[p][((raw << np.uint64(start)) >> np.uint64(8 * p)) & np.uint64(0xFF)]
+    return acc.tobytes()
+
+
+def _chunks(width: int) -> list[tuple[int, int]]:
+    """(first bit, bits) of the <= 16-bit pieces a signal's CRC tables cover (2**16 entries at most each)."""
+    return [(lo, min(16, width - lo)) for lo in range(0, width, 16)]
 
 
 # can.Message's leading parameters, as frame_values passes them positionally (keyword arguments cost more
@@ -105,9 +145,10 @@ def _unfit(m: _Msg, sig: str, raw) -> None:
 def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str) -> str:
     """Python source of one message's packing, unrolled: per data signal v_i (physical value, in fields order)
     clip to [lo_i, hi_i], raw_i by the signal's conversion, range check; then the word (counter and raws,
-    the CRC byte 0), its bytes, and byte 0 = the E2E profile 2 CRC over bytes 1..n-1 and the data id,
-    one table step per byte. Operation for operation what a generic loop over m.fields does, without its
-    per-field tuple unpacking and kind dispatch (which cost most of a frame's encoding)."""
+    the CRC byte 0) and its bytes with byte 0 = the E2E profile 2 CRC over bytes 1..n-1 and the data id,
+    by the signals' CRC tables (see _crc_signal_table). Operation for operation what a generic loop over
+    m.fields does, without its per-field tuple unpacking and kind dispatch (which cost most of a frame's
+    encoding)."""
     vs = [f"v{i}" for i in range(len(m.fields))]
     lines = [f"def {fn}({', '.join(lead + tuple(vs))}):"]
     word = [f"c << {m.counter_shift}"]
@@ -116,6 +157,8 @@ def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str) -> str:
         lines.append(f"    {v} = lo{i} if {v} < lo{i} else (hi{i} if {v} > hi{i} else {v})")
         if kind == _IDENTITY:
             lines.append(f"    r{i} = round({v})")
+        elif kind == _LINEAR and _offset == 0:   # v - 0 is v, bit for bit (-0.0 - 0.0 is -0.0): skip it
+            lines.append(f"    r{i} = round({v} / scale{i})")
         elif kind == _LINEAR:
             lines.append(f"    r{i} = round(({v} - offset{i}) / scale{i})")
         else:
@@ -125,11 +168,18 @@ def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str) -> str:
         word.append(f"r{i} << {start}")
     lines.append("    c = m.counter")
     lines.append("    m.counter = (c + 1) & 0x0F")
-    lines.append(f"    data = bytearray(({' | '.join(word)}).to_bytes({m.length}, 'little'))")
+    lines.append(f"    w = {' | '.join(word)}")
     if m.data_id is not None:
-        lines.append("    crc = T[0xFF ^ data[1]]")
-        lines.extend(f"    crc = T[crc ^ data[{b}]]" for b in range(2, m.length))
-        lines.append(f"    data[0] = T[crc ^ {m.data_id}] ^ 0xFF")
+        crc = ["CRC_K", "CRC_CNT[c]"]
+        for i, f in enumerate(m.fields):   # a table per 16 bits of a signal (see _compile)
+            chunks = _chunks(f[8].bit_length() - 1)
+            crc += ([f"CRC_S{i}_0[r{i}]"] if len(chunks) == 1 else
+                    [f"CRC_S{i}_{j}[(r{i} >> {lo}) & 0x{(1 << n) - 1:X}]" for j, (lo, n) in enumerate(chunks)])
+        # byte 0 is the CRC (the word's byte 0 is the CRC signal, 0 so far, unless a signal reaches into it)
+        keep = " & ~0xFF" if (m.counter_shift < 8 or any(f[1] < 8 for f in m.fields)) else ""
+        lines.append(f"    data = bytearray((w{keep} | ({' ^ '.join(crc)})).to_bytes({m.length}, 'little'))")
+    else:
+        lines.append(f"    data = bytearray(w.to_bytes({m.length}, 'little'))")
     lines.append(f"    return {ret}")
     return "\n".join(lines) + "\n"
 
@@ -139,6 +189,12 @@ def _compile(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, **names: Any) ->
     for i, (_sig, _start, _kind, scale, offset, to_raw, lo, hi, limit) in enumerate(m.fields):
         ns.update({f"lo{i}": lo, f"hi{i}": hi, f"scale{i}": scale, f"offset{i}": offset, f"to_raw{i}": to_raw,
                    f"limit{i}": limit})
+    if m.data_id is not None:
+        ns["CRC_K"] = profile2_crc(bytes(m.length), m.data_id)
+        ns["CRC_CNT"] = _crc_signal_table(m.length, m.counter_shift, 4)   # the counter is & 0x0F
+        for i, f in enumerate(m.fields):
+            for j, (lo, n) in enumerate(_chunks(f[8].bit_length() - 1)):
+                ns[f"CRC_S{i}_{j}"] = _crc_signal_table(m.length, f[1] + lo, n)
     src = _packer_source(m, fn, lead, ret)
     exec(compile(src, f"<sim.ecu packer {m.name}>", "exec"), ns)   # noqa: S102 (our own generated source)
     return ns[fn], src
