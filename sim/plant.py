@@ -302,7 +302,8 @@ class ApuPlant:
                     t_st = 0.0
                 n2 = n * n
                 x = (n - bump_n) / bump_w
-                t_drag = (drag_coef * n2 + (bump * exp(-x * x) if x * x < 16.0 else 0.0)) * dens
+                xx = x * x                 # -x * x is -(x * x) bit for bit (rounding is sign-symmetric)
+                t_drag = (drag_coef * n2 + (bump * exp(-xx) if xx < 16.0 else 0.0)) * dens
                 t_gen = gen_w / (eta_gen * omega) if generator_kw > 0.0 else 0.0
                 t_fric = t_coul * tanh(n / 0.005) + t_visc * n
                 n_new = n + dt * (t_turb + t_st - t_drag - t_gen - t_fric) / j_omega

@@ -63,7 +63,10 @@ class Profile:
         """(generator load kW, bleed demand %) the operator asks for at time t."""
         if self.cooldown_at_s is not None and t >= self.cooldown_at_s:
             return 0.0, 0.0
-        return self._held(self._gt, self.generator_steps, t), self._held(self._bt, self.bleed_steps, t)
+        # _held of both, inlined (called every ECU tick under load)
+        i = bisect.bisect_right(self._gt, t) - 1
+        j = bisect.bisect_right(self._bt, t) - 1
+        return (self.generator_steps[i][1] if i >= 0 else 0.0), (self.bleed_steps[j][1] if j >= 0 else 0.0)
 
     def as_dict(self) -> dict:
         return {"inlet_temp_k": self.inlet_temp_k, "ambient_pressure_kpa": self.ambient_pressure_kpa,

@@ -29,7 +29,7 @@ from gateway.errors import UsageError
 from sim.control import EngineControl
 from sim.ecu import TICK_S, EcuFrameEncoder
 from sim.faults import FaultSpec, PlantFaults, check_fault, draw_fault
-from sim.plant import ApuPlant, draw_unit, load_apu_type
+from sim.plant import HEALTHY, ApuPlant, draw_unit, load_apu_type
 from sim.profiles import Profile, draw_profile
 from sim.sensors import SensorBank
 
@@ -237,7 +237,10 @@ class ScenarioRun:
         s = plant.state
         t0 = sc.t0
         is_hung = spec is not None and spec.name == "hung_start"
+        # FaultSpec.level is 0.0 before the onset and PlantFaults.effects is HEALTHY at a level <= 0: both
+        # calls skipped there (most ticks), with the same values
         level_of = spec.level if spec is not None else None
+        onset = spec.onset_s if spec is not None else math.inf
         effects = pf.effects
         tick = ctrl.tick
         advance = plant.advancer()
@@ -262,8 +265,8 @@ class ScenarioRun:
             if is_hung:
                 level = 1.0 if ctrl.start_complete_s is None else 0.0
             else:
-                level = level_of(t) if level_of is not None else 0.0
-            fx = effects(level)
+                level = 0.0 if t < onset else level_of(t)
+            fx = HEALTHY if level <= 0.0 else effects(level)
             tt = t0 + t
             for c, frame, off, first, name in due_tab[k % cyc]:
                 if c == ED1:
