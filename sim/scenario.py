@@ -248,10 +248,10 @@ class ScenarioRun:
         # tt + offset (offsets non-decreasing in that order, all < TICK_S), and every item is popped within
         # its tick. So yield directly: the frames at offset 0 (timestamp == tt, pushed before the truth),
         # the truth, then the later frames -- the (timestamp, seq) order the heap gives. Checked to hold
-        # exactly in floating point: offsets 0 or >= 1e-6 (|tt| < 1e9: an ulp < 1.2e-7, so tt + offset > tt
-        # and tt + offset < tt + TICK_S), else the heap is used.
+        # exactly in floating point: offsets 0 or >= 1e-6 (|tt| < 2**32, an ulp <= 2**-20 < 1e-6, so
+        # tt + offset > tt and tt + offset < tt + TICK_S), else the heap is used.
         offs = [offsets[n] for n in enc.names]
-        direct = (not jitter and abs(t0) + sc.duration_s + 1.0 < 1e9
+        direct = (not jitter and abs(t0) + sc.duration_s + 1.0 < 2.0 ** 32
                   and all(o == 0.0 or 1e-6 <= o <= TICK_S / 2 for o in offs)
                   and all(a <= b for a, b in zip(offs, offs[1:])))
         late: list[can.Message] = []
