@@ -17,6 +17,7 @@ state at the tick); the plant integrates at `plant_dt_s` (5 ms) in between.
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Iterator
@@ -92,6 +93,14 @@ def validate(sc: Scenario) -> None:
             bad("--onset", sc.onset_s, f"is after the end of the run ({sc.duration_s} s)")
     if sc.magnitude is not None and not math.isfinite(sc.magnitude):
         bad("--magnitude", sc.magnitude, "must be a finite number")
+
+
+def _draws(draw, block: int = 4096):
+    """f() -> the next number of draw(size=block) blocks: the numbers one scalar draw() per value would give,
+    in the same order, as Python floats (a numpy Generator fills an array element by element from its
+    stream, as its scalar calls do), without a numpy call per value. For a run's own stream only: it
+    draws up to a block ahead."""
+    return itertools.chain.from_iterable(draw(size=block).tolist() for _ in itertools.repeat(None)).__next__
 
 
 def _streams(seed: int) -> dict[str, np.random.Generator]:
@@ -230,7 +239,9 @@ class ScenarioRun:
         jit_rng, drop_rng = rs["jitter"], rs["drop"]
         jit_clip = 3.0 * jitter
         drop = sc.drop_rate
-        drop_random = drop_rng.random
+        # per-frame loss and jitter draws, taken in blocks (see _draws: the same numbers in the same order)
+        drop_random = _draws(drop_rng.random)
+        jit_normal = _draws(lambda size: jit_rng.normal(0.0, jitter, size=size))
         last_ts = {n: -math.inf for n in enc.names}
         heap: list[tuple[float, int, str, Any]] = []
         seq = 0
@@ -297,7 +308,7 @@ class ScenarioRun:
                         late.append(msg)
                     continue
                 if jitter:
-                    j = float(jit_rng.normal(0.0, jitter))
+                    j = jit_normal()
                     j = jit_clip if j > jit_clip else (-jit_clip if j < -jit_clip else j)
                     ts = msg.timestamp + j
                     if ts <= last_ts[name]:
