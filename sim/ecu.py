@@ -196,8 +196,14 @@ def _compile(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, **names: Any) ->
             for j, (lo, n) in enumerate(_chunks(f[8].bit_length() - 1)):
                 ns[f"CRC_S{i}_{j}"] = _crc_signal_table(m.length, f[1] + lo, n)
     src = _packer_source(m, fn, lead, ret)
-    exec(compile(src, f"<sim.ecu packer {m.name}>", "exec"), ns)   # noqa: S102 (our own generated source)
+    exec(_code(src, m.name), ns)   # noqa: S102 (our own generated source)
     return ns[fn], src
+
+
+@functools.lru_cache(maxsize=256)
+def _code(src: str, name: str):
+    """The compiled packer source (compiled once per process: every scenario builds the same packers)."""
+    return compile(src, f"<sim.ecu packer {name}>", "exec")
 
 
 class EcuFrameEncoder:
