@@ -214,7 +214,7 @@ class ApuPlant:
     def step(self, dt: float, fuel_cmd_kgh: float, starter_cmd_nm: float, generator_kw: float,
              bleed_pct: float, fx: FaultEffects = HEALTHY) -> PlantState:
         """Advance by dt (s) with the ECU's commands held; returns the (mutated) state."""
-        return self.advance(1, dt, fuel_cmd_kgh, starter_cmd_nm, generator_kw, bleed_pct, fx)
+        return self._advance(1, dt, fuel_cmd_kgh, starter_cmd_nm, generator_kw, bleed_pct, fx)
 
     def advance(self, steps: int, dt: float, fuel_cmd_kgh: float, starter_cmd_nm: float, generator_kw: float,
                 bleed_pct: float, fx: FaultEffects = HEALTHY) -> PlantState:
