@@ -142,7 +142,7 @@ def _unfit(m: _Msg, sig: str, raw) -> None:
     raise ValueError(f"{m.name}.{sig}: raw value {raw} does not fit the signal")
 
 
-def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str) -> str:
+def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, order: tuple[str, ...] | None = None) -> str:
     """Python source of one message's packing, unrolled: per data signal v_i (physical value, in fields order)
     clip to [lo_i, hi_i], raw_i by the signal's conversion, range check; then the word (counter and raws,
     the CRC byte 0) and its bytes with byte 0 = the E2E profile 2 CRC over bytes 1..n-1 and the data id,
@@ -150,7 +150,15 @@ def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str) -> str:
     m.fields does, without its per-field tuple unpacking and kind dispatch (which cost most of a frame's
     encoding)."""
     vs = [f"v{i}" for i in range(len(m.fields))]
-    lines = [f"def {fn}({', '.join(lead + tuple(vs))}):"]
+    if order is None:
+        params = vs
+    else:   # the values in `order` (signal names; a name the message lacks takes a value it ignores)
+        index = {f[0]: i for i, f in enumerate(m.fields)}
+        for f in m.fields:
+            if f[0] not in order:
+                raise KeyError(f[0])
+        params = [vs[index[n]] if n in index else f"_ignored{j}" for j, n in enumerate(order)]
+    lines = [f"def {fn}({', '.join(lead + tuple(params))}):"]
     word = [f"c << {m.counter_shift}"]
     for i, (sig, start, kind, _scale, _offset, _to_raw, _lo, _hi, _limit) in enumerate(m.fields):
         v = vs[i]
@@ -184,7 +192,8 @@ def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _compile(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, **names: Any) -> tuple[Callable, str]:
+def _compile(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, order: tuple[str, ...] | None = None,
+             **names: Any) -> tuple[Callable, str]:
     ns: dict[str, Any] = {"T": CRC8H2F_TABLE, "m": m, "unfit": _unfit, "round": round, "bytearray": bytearray, **names}
     for i, (_sig, _start, _kind, scale, offset, to_raw, lo, hi, limit) in enumerate(m.fields):
         ns.update({f"lo{i}": lo, f"hi{i}": hi, f"scale{i}": scale, f"offset{i}": offset, f"to_raw{i}": to_raw,
@@ -195,7 +204,7 @@ def _compile(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, **names: Any) ->
         for i, f in enumerate(m.fields):
             for j, (lo, n) in enumerate(_chunks(f[8].bit_length() - 1)):
                 ns[f"CRC_S{i}_{j}"] = _crc_signal_table(m.length, f[1] + lo, n)
-    src = _packer_source(m, fn, lead, ret)
+    src = _packer_source(m, fn, lead, ret, order)
     exec(_code(src, m.name), ns)   # noqa: S102 (our own generated source)
     return ns[fn], src
 
@@ -251,11 +260,14 @@ class EcuFrameEncoder:
         # positional, in _MESSAGE_ARGS order. A bytearray: can.Message keeps it as its data instead of copying
         return can.Message(t, m.frame_id, m.is_extended, False, False, self.channel, None, self._payload(m, values))
 
-    def frame_function(self, name: str) -> Callable[..., can.Message]:
-        """f(t, *values) -> the frame of message `name` at time t for its data signals' values in packing
-        order (signal_names), on the encoder's channel as of now: the per-frame path of a scenario (one
-        call, no dict of values), the same frames as frame(). It advances the same counter as frame()."""
+    def frame_function(self, name: str, order: tuple[str, ...] | None = None) -> Callable[..., can.Message]:
+        """f(t, *values) -> the frame of message `name` at time t, on the encoder's channel as of now, for the
+        values of the signals named in `order` (default: its data signals in packing order, signal_names;
+        names it lacks take values it ignores, as frame() ignores extra keys; KeyError for a data signal
+        not in `order`). The per-frame path of a scenario (one call, no dict of values): the same frames as
+        frame(), advancing the same counter."""
         m = self.msgs[name]
         f, _src = _compile(m, "frame", ("t",), "Message(t, frame_id, is_extended, False, False, channel, None, data)",
-                           Message=can.Message, frame_id=m.frame_id, is_extended=m.is_extended, channel=self.channel)
+                           order, Message=can.Message, frame_id=m.frame_id, is_extended=m.is_extended,
+                           channel=self.channel)
         return f
