@@ -64,28 +64,35 @@ def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
 @functools.lru_cache(maxsize=None)
 def _crc_byte_responses(length: int) -> tuple[np.ndarray, ...]:
     """R[p][b] = the zero-init CRC register, over bytes 1..length-1 and then the data id, for a payload that
-    is 0 but for byte b at position p (R[0] all 0: byte 0 is the CRC's own, outside the CRC)."""
+    is 0 but for byte b at position p (R[0] all 0: byte 0 is the CRC's own, outside the CRC). Run for the
+    8 one-bit bytes at each position, the rest by linearity."""
     t = CRC8H2F_TABLE
+
+    def run(p: int, b: int) -> int:
+        crc = 0
+        for q in range(1, length):
+            crc = t[crc ^ (b if q == p else 0)]
+        return t[crc]                 # the data id's step (its own part is in K)
+
     out = [np.zeros(256, np.uint8)]
     for p in range(1, length):
-        resp = np.zeros(256, np.uint8)
-        for b in range(256):
-            crc = 0
-            for q in range(1, length):
-                crc = t[crc ^ (b if q == p else 0)]
-            resp[b] = t[crc]          # the data id's step (its own part is in K)
-        out.append(resp)
+        bit = [run(p, 1 << k) for k in range(8)]
+        resp = [0] * 256
+        for b in range(1, 256):
+            resp[b] = resp[b & (b - 1)] ^ bit[(b & -b).bit_length() - 1]
+        out.append(np.array(resp, np.uint8))
     return tuple(out)
 
 
 @functools.lru_cache(maxsize=None)
 def _crc_signal_table(length: int, start: int, width: int) -> bytes:
-    """S[raw] = the CRC's response to raw << start alone (bits in byte 0 do not count), raw < 2**width."""
+    """S[raw] = the CRC's response to raw << start alone (bits in byte 0 do not count), raw < 2**width <= 2**16."""
     resp = _crc_byte_responses(length)
-    raw = np.arange(1 << width, dtype=np.uint64)
+    raw = np.arange(1 << width, dtype=np.int64)
     acc = np.zeros(1 << width, np.uint8)
     for p in range(max(1, start // 8), min(length, (start + width - 1) // 8 + 1)):
-        acc ^= resp[p][((raw << np.uint64(start)) >> np.uint64(8 * p)) & np.uint64(0xFF)]
+        shift = start - 8 * p        # byte p of raw << start is (raw << shift) & 0xFF, or raw >> -shift
+        acc ^= resp[p][((raw << shift) if shift >= 0 else (raw >> -shift)) & 0xFF]
     return acc.tobytes()
 
 
@@ -94,8 +101,9 @@ def _chunks(width: int) -> list[tuple[int, int]]:
     return [(lo, min(16, width - lo)) for lo in range(0, width, 16)]
 
 
-# can.Message's leading parameters, as frame_values passes them positionally (keyword arguments cost more
-# than the rest of its constructor); checked here so that a python-can that reorders them fails at import
+# can.Message's leading parameters, as frame() and the generated frame functions pass them positionally
+# (keyword arguments cost more than the rest of its constructor); checked here so that a python-can that
+# reorders them fails at import
 _MESSAGE_ARGS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
                  "dlc", "data")
 if tuple(inspect.signature(can.Message).parameters)[:len(_MESSAGE_ARGS)] != _MESSAGE_ARGS:
