@@ -29,8 +29,7 @@ def _plant_only(duration: float) -> float:
     t0 = time.perf_counter()
     for k in range(int(duration / 0.01)):
         o = ctrl.tick(k * 0.01, plant.state.s_speed)
-        for _ in range(2):
-            plant.step(0.005, o.fuel_cmd_kgh, o.starter_cmd_nm, o.generator_kw, o.bleed_pct)
+        plant.advance(2, 0.005, o.fuel_cmd_kgh, o.starter_cmd_nm, o.generator_kw, o.bleed_pct)  # as the scenario
     return time.perf_counter() - t0
 
 
