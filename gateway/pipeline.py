@@ -456,31 +456,34 @@ class Pipeline:
             return True
         return False
 
-    def _emit(self, frames: list[can.Message]) -> list[can.Message]:
+    def _emit(self, build) -> list[can.Message]:
+        """build() -> the frames to send, called only when the gateway transmits (listen-only builds
+        nothing: the frames would go nowhere); they are logged as tx and counted."""
         if self.listen_only:
             return []
+        frames = build()
         for f in frames:
             self._sink.frame(f, "tx", "host")
         self.stats.frames_tx += len(frames)
         return frames
 
     def _send_health(self, t: float) -> list[can.Message]:
-        step = self.last_step
         self.next_due["health"] = t + self.periods["health"]
-        if self.listen_only:
-            return []
+        return self._emit(lambda: [self._health_frame(t)])
+
+    def _health_frame(self, t: float) -> can.Message:
+        step = self.last_step
         if step is None:
-            f = self.encoder.health_status(t, self.health_state, "healthy", 0.0, 0, False, self.comm_ok)
-        else:
-            f = self.encoder.health_status(t, self.health_state, step.map_hypothesis, step.map_probability,
-                                           len(step.alarms), bool(step.alarms), self.comm_ok)
-        return self._emit([f])
+            return self.encoder.health_status(t, self.health_state, "healthy", 0.0, 0, False, self.comm_ok)
+        return self.encoder.health_status(t, self.health_state, step.map_hypothesis, step.map_probability,
+                                          len(step.alarms), bool(step.alarms), self.comm_ok)
 
     def _send_dm1(self, t: float) -> list[can.Message]:
         """DM1 with the latched codes: one frame for up to one DTC, J1939-21 BAM for more."""
         self.next_due["dm1"] = t + self.periods["dm1"]
-        if self.listen_only:
-            return []
+        return self._emit(lambda: self._dm1_frames(t))
+
+    def _dm1_frames(self, t: float) -> list[can.Message]:
         occurrences = self.diagnoser.alarms.occurrences
         dtcs, lamps = [], set()
         for fault in self.dm1_codes:
@@ -490,9 +493,13 @@ class Pipeline:
             dtcs.append(dm1_codec.Dtc(e.spn, e.fmi, occurrences.get(fault, 1)))
             if e.lamp:
                 lamps.add(e.lamp)
-        frames = [can.Message(timestamp=t, arbitration_id=fid, is_extended_id=True, data=data, is_rx=False)
-                  for fid, data in dm1_codec.dm1_frames(dtcs, lamps)]
-        return self._emit(frames)
+        return [can.Message(timestamp=t, arbitration_id=fid, is_extended_id=True, data=data, is_rx=False)
+                for fid, data in dm1_codec.dm1_frames(dtcs, lamps)]
+
+    def _heartbeat(self, t: float) -> can.Message:
+        state = "NO_ECU" if not self.comm_ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
+        return self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx, self.stats.error_total(),
+                                      self.stats.clashes)
 
     def _schedule(self, t: float) -> list[can.Message]:
         """Periodic work due at frame time t."""
@@ -515,16 +522,13 @@ class Pipeline:
             if self._due("health", t):
                 out.extend(self._send_health(t))
             step = self.last_step
-            tx = not self.listen_only       # the deadlines still advance: what falls due when is the same
-            if self._due("probs", t) and step is not None and tx:
-                out.extend(self._emit(self.encoder.fault_probabilities(t, step.posterior)))
-            if self._due("est", t) and step is not None and tx:
-                est = dict(zip(step.state_names, step.state.tolist()))
-                out.extend(self._emit(self.encoder.estimates(t, est)))
-            if self._due("heartbeat", t) and tx:
-                state = "NO_ECU" if not self.comm_ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
-                out.extend(self._emit([self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx,
-                                                              self.stats.error_total(), self.stats.clashes)]))
+            if self._due("probs", t) and step is not None:
+                out.extend(self._emit(lambda: self.encoder.fault_probabilities(t, step.posterior)))
+            if self._due("est", t) and step is not None:
+                out.extend(self._emit(lambda: self.encoder.estimates(
+                    t, dict(zip(step.state_names, step.state.tolist())))))
+            if self._due("heartbeat", t):
+                out.extend(self._emit(lambda: [self._heartbeat(t)]))
             if self._due("dm1", t):
                 out.extend(self._send_dm1(t))
             if self._due("stats", t):
