@@ -128,7 +128,6 @@ class _Msg:
     ranges: dict[str, tuple[float, float]]
     counter: int = 0
     pack: Any = None      # pack(*values in fields order) -> bytearray, compiled by _compile_packer
-    source: str = ""      # its generated source (for reading and debugging)
 
 
 def _field(m, s) -> tuple:
@@ -201,8 +200,8 @@ def _packer_source(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, order: tup
 
 
 def _compile(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, order: tuple[str, ...] | None = None,
-             **names: Any) -> tuple[Callable, str]:
-    ns: dict[str, Any] = {"T": CRC8H2F_TABLE, "m": m, "unfit": _unfit, "round": round, "bytearray": bytearray, **names}
+             **names: Any) -> Callable:
+    ns: dict[str, Any] = {"m": m, "unfit": _unfit, "round": round, "bytearray": bytearray, **names}
     for i, (_sig, _start, _kind, scale, offset, to_raw, lo, hi, limit) in enumerate(m.fields):
         ns.update({f"lo{i}": lo, f"hi{i}": hi, f"scale{i}": scale, f"offset{i}": offset, f"to_raw{i}": to_raw,
                    f"limit{i}": limit})
@@ -213,8 +212,8 @@ def _compile(m: _Msg, fn: str, lead: tuple[str, ...], ret: str, order: tuple[str
             for j, (lo, n) in enumerate(_chunks(f[8].bit_length() - 1)):
                 ns[f"CRC_S{i}_{j}"] = _crc_signal_table(m.length, f[1] + lo, n)
     src = _packer_source(m, fn, lead, ret, order)
-    exec(_code(src, m.name), ns)   # noqa: S102 (our own generated source)
-    return ns[fn], src
+    exec(_code(src, m.name), ns)   # noqa: S102 (our own generated source; _packer_source gives it to read)
+    return ns[fn]
 
 
 @functools.lru_cache(maxsize=256)
@@ -246,7 +245,7 @@ class EcuFrameEncoder:
                                    i * 0.001, data_id, sigs["Counter"].start, fields,
                                    {f[0]: (f[6], f[7]) for f in fields})
             msg = self.msgs[name]
-            msg.pack, msg.source = _compile(msg, "pack", (), "data")
+            msg.pack = _compile(msg, "pack", (), "data")
         self.names = tuple(self.msgs)
 
     def due(self, k: int) -> list[str]:
@@ -255,10 +254,6 @@ class EcuFrameEncoder:
     def payload(self, name: str, values: dict[str, float]) -> bytes:
         """The frame's data bytes for physical `values` (every data signal of the message)."""
         return bytes(self._payload(self.msgs[name], values))
-
-    def signal_names(self, name: str) -> tuple[str, ...]:
-        """The message's data signals in packing order: the order `frame_values` takes their values in."""
-        return tuple(f[0] for f in self.msgs[name].fields)
 
     def _payload(self, m: _Msg, values: dict[str, float]) -> bytearray:
         return m.pack(*[values[f[0]] for f in m.fields])
@@ -270,12 +265,11 @@ class EcuFrameEncoder:
 
     def frame_function(self, name: str, order: tuple[str, ...] | None = None) -> Callable[..., can.Message]:
         """f(t, *values) -> the frame of message `name` at time t, on the encoder's channel as of now, for the
-        values of the signals named in `order` (default: its data signals in packing order, signal_names;
+        values of the signals named in `order` (default: its data signals in packing order;
         names it lacks take values it ignores, as frame() ignores extra keys; KeyError for a data signal
         not in `order`). The per-frame path of a scenario (one call, no dict of values): the same frames as
         frame(), advancing the same counter."""
         m = self.msgs[name]
-        f, _src = _compile(m, "frame", ("t",), "Message(t, frame_id, is_extended, False, False, channel, None, data)",
-                           order, Message=can.Message, frame_id=m.frame_id, is_extended=m.is_extended,
-                           channel=self.channel)
-        return f
+        return _compile(m, "frame", ("t",), "Message(t, frame_id, is_extended, False, False, channel, None, data)",
+                        order, Message=can.Message, frame_id=m.frame_id, is_extended=m.is_extended,
+                        channel=self.channel)

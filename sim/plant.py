@@ -179,7 +179,7 @@ class ApuPlant:
         s.egt = s.s_egt = self.inlet_temp_k
         s.oil_temp = s.s_oil_temp = self.inlet_temp_k - 273.15
         self._alpha_cache: dict[float, tuple[float, ...]] = {}
-        self._advance = self._make_advance()
+        self.advance = self._make_advance()   # see _make_advance
 
     # ----------------------------------------------------------------- references
     def full_power_fuel_kgh(self, generator_kw: float | None = None, bleed_pct: float = 100.0) -> float:
@@ -211,22 +211,10 @@ class ApuPlant:
             self._alpha_cache[dt] = a
         return a
 
-    def step(self, dt: float, fuel_cmd_kgh: float, starter_cmd_nm: float, generator_kw: float,
-             bleed_pct: float, fx: FaultEffects = HEALTHY) -> PlantState:
-        """Advance by dt (s) with the ECU's commands held; returns the (mutated) state."""
-        return self._advance(1, dt, fuel_cmd_kgh, starter_cmd_nm, generator_kw, bleed_pct, fx)
-
-    def advance(self, steps: int, dt: float, fuel_cmd_kgh: float, starter_cmd_nm: float, generator_kw: float,
-                bleed_pct: float, fx: FaultEffects = HEALTHY) -> PlantState:
-        """`steps` steps of dt (s) with the ECU's commands and the fault effects held; returns the (mutated) state."""
-        return self._advance(steps, dt, fuel_cmd_kgh, starter_cmd_nm, generator_kw, bleed_pct, fx)
-
-    def advancer(self):
-        """The function behind `advance` (same arguments), to call without the method's extra call."""
-        return self._advance
-
     def _make_advance(self):
-        """Build `advance` as a closure over this plant's parameters (fixed once the plant is built).
+        """`advance(steps, dt, fuel_cmd_kgh, starter_cmd_nm, generator_kw, bleed_pct, fx=HEALTHY)`: `steps`
+        steps of dt (s) with the ECU's commands and the fault effects held; returns the (mutated) state.
+        Built once per plant (self.advance) as a closure over the plant's parameters (fixed once it is built).
 
         The same arithmetic as `steps` calls of one step, operation for operation (same rounding), but with
         the parameters bound once (closure variables), and the fault effects and the state in local variables

@@ -54,16 +54,11 @@ class Profile:
         self._gt = [t for t, _ in self.generator_steps]
         self._bt = [t for t, _ in self.bleed_steps]
 
-    @staticmethod
-    def _held(times: list[float], steps: list[tuple[float, float]], t: float) -> float:
-        i = bisect.bisect_right(times, t) - 1
-        return steps[i][1] if i >= 0 else 0.0
-
     def demand(self, t: float) -> tuple[float, float]:
         """(generator load kW, bleed demand %) the operator asks for at time t."""
         if self.cooldown_at_s is not None and t >= self.cooldown_at_s:
             return 0.0, 0.0
-        # _held of both, inlined (called every ECU tick under load)
+        # the step in force at t of each (the last whose time is <= t; 0 before the first)
         i = bisect.bisect_right(self._gt, t) - 1
         j = bisect.bisect_right(self._bt, t) - 1
         return (self.generator_steps[i][1] if i >= 0 else 0.0), (self.bleed_steps[j][1] if j >= 0 else 0.0)

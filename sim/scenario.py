@@ -197,22 +197,11 @@ class ScenarioRun:
             "inlet_temp": n_ticks // per["APU_Ambient"] + 1, "ambient_pressure": n_ticks // per["APU_Ambient"] + 1,
         }
         sensors = SensorBank(apu_type, counts, rs["noise"], sc.noise_scale, spec)
-        # The readings, the same as Sensor.read gives: the engine-data messages (most of the readings) with
-        # no sensor fault on any of their channels add the next noise sample inline (Sensor.noise_stream, a
-        # C-level next()); otherwise, and for the ambient probes, Sensor.reader(value, t).
-        chans = sensors.sensors
-        ed1_names, ed2_names = ("rotor_speed", "egt", "fuel_flow"), ("oil_pressure", "oil_temp", "vibration")
-        plain1 = all(chans[n].fault is None for n in ed1_names)
-        plain2 = all(chans[n].fault is None for n in ed2_names)
-        if plain1:
-            nz_speed, nz_egt, nz_fuel = (chans[n].noise_stream() for n in ed1_names)
-        else:
-            rd_speed, rd_egt, rd_fuel = (chans[n].reader() for n in ed1_names)
-        if plain2:
-            nz_oil_p, nz_oil_t, nz_vib = (chans[n].noise_stream() for n in ed2_names)
-        else:
-            rd_oil_p, rd_oil_t, rd_vib = (chans[n].reader() for n in ed2_names)
-        rd_inlet, rd_amb = chans["inlet_temp"].reader(), chans["ambient_pressure"].reader()
+        # The readings, the same as Sensor.read gives, through Sensor.reader (a channel without a fault
+        # adds its next noise sample by a C-level next() instead of read()'s index and fault checks)
+        rd_speed, rd_egt, rd_fuel, rd_oil_p, rd_oil_t, rd_vib, rd_inlet, rd_amb = (
+            sensors.sensors[n].reader() for n in ("rotor_speed", "egt", "fuel_flow", "oil_pressure", "oil_temp",
+                                                  "vibration", "inlet_temp", "ambient_pressure"))
         # Each message's readings go to its frame function as arguments, in the order written below (no
         # dict per frame); a message other than the first three is the ambient one, as before.
         layout = {"APU_EngineData1": ("RotorSpeed", "EGT", "FuelFlow"),
@@ -248,7 +237,7 @@ class ScenarioRun:
         onset = spec.onset_s if spec is not None else math.inf
         effects = pf.effects
         tick = ctrl.tick
-        advance = plant.advancer()
+        advance = plant.advance
         # Without jitter the heap's order is known beforehand: a tick's frames go out in schedule order at
         # tt + offset (offsets non-decreasing in that order, all < TICK_S), and every item is popped within
         # its tick. So yield directly: the frames at offset 0 (timestamp == tt, pushed before the truth),
@@ -275,19 +264,11 @@ class ScenarioRun:
             tt = t0 + t
             for c, frame, off, first, name in due_tab[k % cyc]:
                 if c == ED1:
-                    if plain1:
-                        msg = frame(tt + off, s.s_speed * rated + nz_speed(), s.s_egt + nz_egt(),
-                                    s.s_fuel_flow + nz_fuel())
-                    else:
-                        msg = frame(tt + off, rd_speed(s.s_speed * rated, t), rd_egt(s.s_egt, t),
-                                    rd_fuel(s.s_fuel_flow, t))
+                    msg = frame(tt + off, rd_speed(s.s_speed * rated, t), rd_egt(s.s_egt, t),
+                                rd_fuel(s.s_fuel_flow, t))
                 elif c == ED2:
-                    if plain2:
-                        msg = frame(tt + off, s.s_oil_pressure + nz_oil_p(), s.s_oil_temp + nz_oil_t(),
-                                    s.vibration + nz_vib())
-                    else:
-                        msg = frame(tt + off, rd_oil_p(s.s_oil_pressure, t), rd_oil_t(s.s_oil_temp, t),
-                                    rd_vib(s.vibration, t))
+                    msg = frame(tt + off, rd_oil_p(s.s_oil_pressure, t), rd_oil_t(s.s_oil_temp, t),
+                                rd_vib(s.vibration, t))
                 elif c == CTL:
                     msg = frame(tt + off, o.mode, 1 if o.starter_on else 0, o.speed_setpoint_rpm,
                                 o.fuel_cmd_kgh / fuel_full * 100.0, o.generator_kw, o.bleed_pct)

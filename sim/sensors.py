@@ -67,21 +67,14 @@ class Sensor:
             r += f.magnitude * self.fault_sigma * f.level(t)
         return r
 
-    def noise_stream(self) -> Callable[[], float]:
-        """next() of this channel's noise from here on, then 0.0 (as read() adds once the drawn samples are
-        used up): a noise-only channel's reading is value + noise_stream()(). It takes the channel over
-        (mix no read() calls with it); a channel with a fault has no such stream (read() it)."""
-        if self.fault is not None:
-            raise ValueError(f"{self.name}: has a sensor fault, read() it")
-        return itertools.chain(self.noise[self.i:], itertools.repeat(0.0)).__next__
-
     def reader(self) -> Callable[[float, float], float]:
         """A callable (value, t) -> the reading `read` would give; it takes the channel over from here
         (mix no read() calls with it). Without a fault on this channel: value + the next noise sample
-        by the C-level noise_stream() instead of read()'s index and fault checks."""
+        (0.0 once the drawn samples are used up, as read() adds) by a C-level next() instead of read()'s
+        index and fault checks."""
         if self.fault is not None:
             return self.read
-        nxt = self.noise_stream()
+        nxt = itertools.chain(self.noise[self.i:], itertools.repeat(0.0)).__next__
         return lambda value, t: value + nxt()
 
 
