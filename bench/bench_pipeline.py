@@ -58,23 +58,6 @@ def bench_decode(frames):
     return ours, ref
 
 
-OTHER_NODE_IDS = tuple(range(0x6A0, 0x6B0))   # 16 ids of other nodes, none in the DBC
-
-
-def loaded_bus(ecu, rate: float = 8000.0, seed: int = 1) -> list:
-    """The ECU's frames at their own times plus other nodes' frames (random payloads) evenly spaced
-    between them, `rate` frames/s in all, in time order: a log of a fully loaded bus."""
-    import random
-    import can
-    rng = random.Random(seed)
-    t0, t1 = ecu[0].timestamp, ecu[-1].timestamp
-    n = max(0, int((t1 - t0) * rate) - len(ecu))
-    other = [can.Message(timestamp=t0 + (t1 - t0) * i / n, arbitration_id=OTHER_NODE_IDS[i % len(OTHER_NODE_IDS)],
-                         data=bytes(rng.randrange(256) for _ in range(8)), is_extended_id=False)
-             for i in range(n)]
-    return sorted(ecu + other, key=lambda m: m.timestamp)
-
-
 def bench_replay(frames):
     from mcap.writer import Writer
     import json
@@ -240,7 +223,8 @@ def run(quick: bool = False) -> list:
     from gateway.recording.jsontext import HAVE_ORJSON
     json_numbers = "orjson" if HAVE_ORJSON else "float.__repr__ (orjson not installed)"
     dec, dec_ref = bench_decode(frames)
-    loaded = loaded_bus(frames)
+    from sim.scenario import with_other_nodes
+    loaded = with_other_nodes(frames)
     rep, rep_ref = bench_replay(loaded)
     rep_ecu, _ = bench_replay(frames)
     log_s = frames[-1].timestamp - frames[0].timestamp

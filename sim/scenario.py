@@ -19,6 +19,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import random
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Iterator
 
@@ -330,6 +331,22 @@ def run_scenario(sc: Scenario, dbc_path=None) -> ScenarioResult:
             tr(obj)
     res.labels = run.labels
     return res
+
+
+OTHER_NODE_IDS = tuple(range(0x6A0, 0x6B0))   # 16 ids of other nodes on the bus, none in the DBC
+
+
+def with_other_nodes(frames: list[can.Message], rate: float = 8000.0, seed: int = 1) -> list[can.Message]:
+    """The ECU's frames at their own times plus other nodes' frames (OTHER_NODE_IDS, random 8-byte
+    payloads) evenly spaced between the first and the last, `rate` frames/s in all, in time order:
+    the log of a loaded bus (8,000 frames/s is a fully loaded 1 Mbit/s bus)."""
+    rng = random.Random(seed)
+    t0, t1 = frames[0].timestamp, frames[-1].timestamp
+    n = max(0, int((t1 - t0) * rate) - len(frames))
+    other = [can.Message(timestamp=t0 + (t1 - t0) * i / n, arbitration_id=OTHER_NODE_IDS[i % len(OTHER_NODE_IDS)],
+                         data=bytes(rng.randrange(256) for _ in range(8)), is_extended_id=False)
+             for i in range(n)]
+    return sorted(frames + other, key=lambda m: m.timestamp)
 
 
 def scenario_dict(sc: Scenario) -> dict:

@@ -783,17 +783,12 @@ def test_a_fully_loaded_bus_changes_no_decision_and_loses_no_frame():
     """The replay benchmark's log: a faulty cycle's ECU traffic with other nodes' frames (ids outside
     the DBC, random payloads) filling the bus to 8,000 frames/s. The decisions equal those of the
     ECU's traffic alone, the fault is raised in both, and every frame is kept and counted."""
-    import random
-    from sim.scenario import Scenario, run_scenario
+    from sim.scenario import Scenario, run_scenario, with_other_nodes
     ecu = run_scenario(Scenario(duration_s=80.0, seed=7, fault="oil_pressure_drop", onset_s=50.0,
                                     magnitude=80.0)).frames
-    rng = random.Random(3)
-    t0, t1 = ecu[0].timestamp, ecu[-1].timestamp
-    n = int((t1 - t0) * 8000) - len(ecu)
-    other = [can.Message(timestamp=t0 + (t1 - t0) * i / n, arbitration_id=0x6A0 + i % 16,
-                         data=bytes(rng.randrange(256) for _ in range(8)), is_extended_id=False)
-             for i in range(n)]
-    loaded = sorted(ecu + other, key=lambda m: m.timestamp)
+    loaded = with_other_nodes(ecu, 8000.0, seed=3)
+    n = len(loaded) - len(ecu)
+    assert n > 70 * 7000                 # the bus is loaded
 
     def health(frames):
         p = new_pipeline(CollectingSink(topics={"/apu/health", "/gateway/stats"}))
