@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
-
-import math
 
 from gateway.contract import INPUT_NAMES, MEASURED_NAMES, MODES
 
