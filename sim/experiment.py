@@ -9,6 +9,7 @@ floats reaches the estimator except through the frames.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 from dataclasses import asdict, dataclass
@@ -122,6 +123,15 @@ def make_baselines(cfg) -> dict:
     return {name: cls(cfg) for name, cls in b.BASELINES.items()}
 
 
+def _blocks(it, n: int):
+    """The items of `it`, taken from it n at a time."""
+    while True:
+        block = list(itertools.islice(it, n))
+        if not block:
+            return
+        yield from block
+
+
 def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> dict:
     """One cycle through the CAN path and the gateway. Returns plain data (picklable)."""
     from gateway.contract import load_database
@@ -160,10 +170,10 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
             update(m.t, s, named, fired)
 
     pipe.observers.append(observe)
-    # The simulator's whole cycle first, then the gateway over its frames: the same frames in the same
-    # order as interleaved, and on this CPU ~15 % faster per cycle (each phase keeps its own code and
-    # data in the caches; a cycle's items are a few MB)
-    items = list(run)
+    # The simulator a block of items at a time (~2 min of a cycle), then the gateway over its frames:
+    # the same frames in the same order as interleaved, and on this CPU ~15 % faster per cycle (each
+    # phase keeps its own code and data in the caches); the block bounds the memory of a long --duration
+    items = _blocks(iter(run), 32768)
     truth = []
     frames = 0
     bus_pair = None
@@ -189,7 +199,6 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
         if bus_pair is not None:
             for b in bus_pair:
                 b.shutdown()
-    del items
     pipe.finish()
     labels = run.labels
     table = table1.table()
