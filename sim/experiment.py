@@ -97,7 +97,7 @@ class ScoreTracker:
 def _method_score(step) -> tuple[float, str]:
     """Fault score 1 - P(healthy), the quantity the method's threshold rule tests against beta (a sensor
     fault's probability is spread over several mixture components), and the most probable fault."""
-    p = np.asarray(step.posterior, float).tolist()
+    p = step.posterior_list
     k = max(FAULT_IDX, key=p.__getitem__)
     return 1.0 - p[0], HYPOTHESES[k]
 

@@ -10,8 +10,6 @@ No I/O; every number comes from the configuration (gateway/data/diagnosis.toml).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from gateway.contract import FAULTS, HYPOTHESES
@@ -27,28 +25,62 @@ H_INDEX = {h: i for i, h in enumerate(HYPOTHESES)}
 S_INDEX = {s: i for i, s in enumerate(SIGNATURE_NAMES)}
 
 
-@dataclass
+class _MadeOnAccess:
+    """A DiagnosisStep array made on its first access from what the step kept (then stored)."""
+
+    def __init__(self, make):
+        self.make = make
+
+    def __set_name__(self, owner, name):
+        self.slot = "_" + name
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        v = getattr(obj, self.slot)
+        if v is None:
+            v = self.make(obj)
+            setattr(obj, self.slot, v)
+        return v
+
+
 class DiagnosisStep:
-    t: float
-    state: np.ndarray
-    state_names: tuple
-    std: np.ndarray
-    y_pred: np.ndarray
-    innovation: np.ndarray
-    normalized: np.ndarray
-    nis: float
-    dof: int
-    gated: np.ndarray
-    posterior: np.ndarray
-    map_hypothesis: str
-    map_probability: float
-    decision: str
-    alarms: tuple
-    health_state: str
-    events: list = field(default_factory=list)
-    signature: np.ndarray | None = None
-    stuck: np.ndarray | None = None
-    signature_loglik: list | None = None   # log p(signature | F_i) per hypothesis, before any weighting
+    """One step of the diagnosis: the estimate, the innovation, the posterior, the decision.
+
+    t, state (x), state_names, std (sqrt of diag P), y_pred, innovation, normalized, nis, dof,
+    gated, posterior (and posterior_list, its values as a list), map_hypothesis, map_probability,
+    decision, alarms, health_state, events, signature, stuck, signature_loglik (log p(signature |
+    F_i) per hypothesis, before any weighting).
+
+    std, y_pred, innovation, normalized, gated and stuck are made on first access from the
+    filter's covariance and lists: most steps are read only for their posterior and decision
+    (the evaluation reads none of them), and ten small arrays a step cost more than the rest of
+    this record. The arrays a step holds are its own: the filter makes new ones every step.
+    """
+
+    __slots__ = ("t", "state", "state_names", "_P", "_std", "_lists", "_y_pred", "_innovation", "_normalized",
+                 "_gated", "_stuck", "nis", "dof", "posterior", "posterior_list", "map_hypothesis",
+                 "map_probability", "decision", "alarms", "health_state", "events", "signature",
+                 "signature_loglik")
+
+    def __init__(self, t: float, state: np.ndarray, state_names: tuple, P: np.ndarray, lists: tuple,
+                 nis: float, dof: int, posterior: np.ndarray, posterior_list: list, map_hypothesis: str,
+                 map_probability: float, decision: str, alarms: tuple, health_state: str, events: list,
+                 signature: np.ndarray | None, signature_loglik: list | None):
+        """lists: (y_pred, innovation, normalized, gated, stuck) as the filter keeps them."""
+        self.t, self.state, self.state_names, self._P, self._lists = t, state, state_names, P, lists
+        self._std = self._y_pred = self._innovation = self._normalized = self._gated = self._stuck = None
+        self.nis, self.dof, self.posterior, self.posterior_list = nis, dof, posterior, posterior_list
+        self.map_hypothesis, self.map_probability, self.decision = map_hypothesis, map_probability, decision
+        self.alarms, self.health_state, self.events = alarms, health_state, events
+        self.signature, self.signature_loglik = signature, signature_loglik
+
+    std = _MadeOnAccess(lambda s: np.sqrt(np.maximum(s._P.diagonal(), 0.0)))
+    y_pred = _MadeOnAccess(lambda s: np.array(s._lists[0]))
+    innovation = _MadeOnAccess(lambda s: np.array(s._lists[1]))
+    normalized = _MadeOnAccess(lambda s: np.array(s._lists[2]))
+    gated = _MadeOnAccess(lambda s: np.array(s._lists[3]))
+    stuck = _MadeOnAccess(lambda s: np.array(s._lists[4]))
 
 
 def build_likelihood(cc: dict, d: int = len(SIGNATURE_NAMES)) -> GaussianMixtureLikelihood:
@@ -159,10 +191,8 @@ class Diagnoser:
         self.stuck_samples = int(sc["stuck_samples"])
         self.invalid_timeout_s = float(sc["invalid_timeout_s"])
         self.stuck_log_lr = float(cc["stuck_log_lr"])
-        self.u = np.zeros(9)                               # INPUTS + time since the start began
-        self.u[:8] = np.asarray(ec["u_default"], float)
-        self.u[8] = -1.0
-        self._ul = self.u.tolist()
+        # INPUTS (the last valid value of each held) + the time since the start began
+        self._ul = [float(v) for v in ec["u_default"]] + [-1.0]
         self._all_initialised = False
         self._start_t: float | None = None
         self._initialised = np.zeros(5, bool)
@@ -179,9 +209,10 @@ class Diagnoser:
         """Start each physical state at its first valid measurement (the filter then converges)."""
         new = valid & ~self._initialised
         if new.any():
-            x = self.ekf.x
+            x = self.ekf.x.copy()               # a new array: the last step's record holds the old one
             for i in np.flatnonzero(new):
                 x[i] = y[i]
+            self.ekf.x = x
             self._initialised |= new
 
     def step(self, m: MeasurementVector) -> DiagnosisStep:
@@ -200,7 +231,6 @@ class Diagnoser:
         else:
             self._start_t = None
             ul[8] = -1.0
-        u = self.u = np.array(ul)
         # data quality: exact repeats (stuck sensor) and long invalidity
         last, rep, lvt = self._last_y, self._repeat, self._last_valid_t
         stuck_l, long_invalid, use_l = [False] * 5, False, [False] * 5
@@ -224,11 +254,11 @@ class Diagnoser:
         self._t_prev = t
         q = self.q_run if live else self.q_start
         ekf = self.ekf
-        ekf.step(t, yl, use_l, u, q)
+        ekf.step(t, yl, use_l, ul, q)
         x = ekf.x
         clf = self.classifier
         post_prev_healthy = float(clf.posterior[0])
-        sig = self.signature.step(t, dt if dt > 0.0 else 0.0, x, u, post_prev_healthy)
+        sig = self.signature.step(t, dt if dt > 0.0 else 0.0, x, ul, post_prev_healthy)
         sig_ll = clf.lik.loglik_list(sig)                # log p(s_k | F_i): the signature's evidence
         ll = sig_ll
         if self.signature.in_hold and self.hold_evidence_weight < 1.0:
@@ -253,13 +283,8 @@ class Diagnoser:
         pmap = max(post_l)
         kmap = post_l.index(pmap)
         return DiagnosisStep(
-            t=t, state=x.copy(), state_names=STATE_NAMES, std=ekf.std(), y_pred=ekf.y_pred,
-            innovation=ekf.innovation, normalized=ekf.normalized, nis=ekf.nis, dof=ekf.dof,
-            gated=ekf.gated, posterior=post.copy(), map_hypothesis=HYPOTHESES[kmap],
-            map_probability=pmap, decision=decision, alarms=self.alarms.alarms,
-            health_state=self.alarms.health_state, events=events, signature=sig.copy(), stuck=np.array(stuck_l),
-            signature_loglik=sig_ll,
-        )
-
+            t, x, STATE_NAMES, ekf.P, ekf.step_lists + (stuck_l,), ekf.nis, ekf.dof,
+            post, post_l, HYPOTHESES[kmap], pmap, decision, self.alarms.alarms, self.alarms.health_state, events,
+            sig, sig_ll)
 
 __all__ = ["Diagnoser", "DiagnosisStep", "build_classifier", "build_ekf", "build_likelihood"]

@@ -175,11 +175,12 @@ class SignatureTracker:
         self.fuel_carry_lookback_s = float(fuel_carry_lookback_s)
         self._fuel_hist: deque = deque()
 
-    def step(self, t: float, dt: float, x: np.ndarray, u: np.ndarray, p_healthy: float) -> np.ndarray:
+    def step(self, t: float, dt: float, x: np.ndarray, u, p_healthy: float) -> np.ndarray:
+        """u: the inputs as a list or an array (read, not kept)."""
         theta = self._theta
         theta[:N_HEALTH] = x[HEALTH]
         theta[N_HEALTH] = x[IW]
-        ul = u.tolist()                        # plain floats: cheaper than numpy scalars here
+        ul = u if type(u) is list else u.tolist()   # plain floats: cheaper than numpy scalars here
         mode = ul[U_MODE]
         sp, load, bleed = ul[U_SP], ul[U_LOAD], ul[U_BLEED]
         last = self._u_last

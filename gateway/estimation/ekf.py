@@ -275,6 +275,12 @@ class Ekf:
         self.x = out[n]
 
     @property
+    def step_lists(self) -> tuple:
+        """(y_pred, innovation, normalized, gated) of the last update as the lists the filter keeps
+        (new lists every update: a caller may hold them; do not modify)."""
+        return self._y_pred, self._innov, self._norm, self._gated
+
+    @property
     def normalized_list(self) -> list:
         """The last update's normalised innovations as the list the filter keeps (do not modify)."""
         return self._norm
