@@ -319,14 +319,12 @@ class Pipeline:
         ok = True
         last_good = self.last_good
         timeout = self.silence_timeout
+        repeats, limit = self.counters.repeats, self.stuck_limit     # CounterMonitor.stuck, inlined
         for n in self._ecu_list:
             g = last_good.get(n)
-            if g is None or not t - g <= timeout:
+            if g is None or not t - g <= timeout or repeats.get(n, 0) >= limit:
                 ok = False
                 break
-        if ok:
-            stuck, limit = self.counters.stuck, self.stuck_limit
-            ok = not any([stuck(n, limit) for n in self._ecu_list])
         if ok != self.comm_ok:
             self.comm_ok = ok
             self.diagnoser.set_comm_ok(ok, t)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,11 +43,12 @@ class MeasurementVector:
 
     def hold_inputs(self, held: list) -> None:
         """held[i] = u[i] where u[i] is valid and finite: the last valid value of each input is held."""
-        isfinite = math.isfinite
         _, _, u, u_valid = self.lists()
-        for i, (v, ok) in enumerate(zip(u, u_valid)):
-            if ok and isfinite(v):
+        i = 0
+        for v in u:
+            if v - v == 0.0 and u_valid[i]:           # finite (inf - inf and NaN - NaN are NaN) and valid
                 held[i] = v
+            i += 1
 
     def as_dict(self) -> dict:
         """The /apu/measurement record: {"t", <measured>: y or None, <inputs>: u or None, "mode_name",
