@@ -108,4 +108,5 @@ class AlarmLatch:
 
     @property
     def alarms(self) -> tuple[str, ...]:
-        return tuple(h for h in HYPOTHESES if h in self.latched)
+        latched = self.latched
+        return tuple(h for h in HYPOTHESES if h in latched) if latched else ()

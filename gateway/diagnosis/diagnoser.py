@@ -9,7 +9,6 @@ No I/O; every number comes from the configuration (gateway/data/diagnosis.toml).
 
 from __future__ import annotations
 
-import math
 import numpy as np
 
 from gateway.contract import FAULTS, HYPOTHESES
@@ -218,9 +217,7 @@ class Diagnoser:
     def step(self, m: MeasurementVector) -> DiagnosisStep:
         # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
         t = float(m.t)
-        isfinite = math.isfinite
         yl, valid_in, _, _ = m.lists()
-        vl = [v and isfinite(a) for v, a in zip(valid_in, yl)]
         ul = self._ul
         m.hold_inputs(ul)                               # the last valid value of each input
         mode = ul[0]
@@ -235,13 +232,17 @@ class Diagnoser:
         last, rep, lvt = self._last_y, self._repeat, self._last_valid_t
         stuck_l, long_invalid, use_l = [False] * 5, False, [False] * 5
         live = mode in STEADY_MODES          # a sensor at a floor (fuel 0 in shutdown) repeats legitimately
+        stuck_samples = self.stuck_samples
         for i in range(5):
-            if vl[i]:
-                rep[i] = rep[i] + 1 if (live and yl[i] == last[i]) else 0
-                last[i] = yl[i]
+            v = yl[i]
+            if valid_in[i] and v - v == 0.0:  # valid and finite
+                rep[i] = rep[i] + 1 if (live and v == last[i]) else 0
+                last[i] = v
                 lvt[i] = t
-                stuck_l[i] = rep[i] >= self.stuck_samples
-                use_l[i] = not stuck_l[i]
+                if rep[i] >= stuck_samples:
+                    stuck_l[i] = True
+                else:
+                    use_l[i] = True
             else:
                 rep[i] = 0
                 if lvt[i] is not None and t - lvt[i] > self.invalid_timeout_s:
