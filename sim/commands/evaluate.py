@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -26,9 +27,28 @@ _CFG = None
 _PROTO = None
 
 
-def _init(cfg, proto):
+def _use(cfg, proto):
+    """The configuration and protocol _work runs its cycles with, in this process."""
     global _CFG, _PROTO
     _CFG, _PROTO = cfg, proto
+
+
+def _init(cfg, proto):
+    """Each worker's start."""
+    _use(cfg, proto)
+    _cycles_gc()
+
+
+def _cycles_gc() -> tuple:
+    """A cycle allocates millions of short-lived objects that hold no reference cycles (frames,
+    vectors, lists of floats; reference counting frees them). At CPython's default the cyclic
+    collector scans the young generation every 700 net allocations and finds nothing: ~4 % of a
+    cycle's instructions. Every 20,000 instead, with what is loaded by now moved out of its way.
+    Returns the thresholds it replaced."""
+    old = gc.get_threshold()
+    gc.freeze()
+    gc.set_threshold(20000, 10, 10)
+    return old
 
 
 def _work(spec_and_traces):
@@ -110,10 +130,15 @@ examples:
             onsets[r["spec"]["index"]] = r["labels"].get("onset_s")
 
         if args.jobs == 1:
-            _init(cfg, proto)
-            for k, j in enumerate(jobs):
-                collect(_work(j))
-                _progress(k + 1, len(jobs), wall0)
+            _use(cfg, proto)
+            old = _cycles_gc()
+            try:
+                for k, j in enumerate(jobs):
+                    collect(_work(j))
+                    _progress(k + 1, len(jobs), wall0)
+            finally:                       # this process goes on (a test, a notebook): as it was
+                gc.unfreeze()
+                gc.set_threshold(*old)
         else:
             # the trace cycles first, so that Figures 1 and 2 (matplotlib's import and two plots,
             # about a second) are drawn by this process while the last cycles still run on fewer
