@@ -155,6 +155,7 @@ class _HealthyModelFilter:
         self.learn_s = float(_bconf(config).get("learn_s", 10.0))
         self.u = [float(v) for v in config["ekf"]["u_default"]]      # the inputs, last valid held
         self.init = [False] * 5
+        self._all_init = False
         self._steady_since: float | None = None
         self.testing = False
         self.config = config
@@ -180,16 +181,17 @@ class _HealthyModelFilter:
             return self.ekf
         self._last_m = m
         # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
-        isfinite = math.isfinite
         u = self.u
         m.hold_inputs(u)
         y, valid_in, _, _ = m.lists()
-        valid = [bool(ok) and isfinite(v) for ok, v in zip(valid_in, y)]
-        init, x = self.init, self.ekf.x
-        for i in range(5):
-            if valid[i] and not init[i]:      # a channel's first valid sample starts its state
-                x[i] = y[i]
-                init[i] = True
+        valid = [ok and v - v == 0.0 for ok, v in zip(valid_in, y)]     # valid and finite
+        if not self._all_init:
+            init, x = self.init, self.ekf.x
+            for i in range(5):
+                if valid[i] and not init[i]:      # a channel's first valid sample starts its state
+                    x[i] = y[i]
+                    init[i] = True
+            self._all_init = all(init)
         if u[0] in STEADY_MODES:
             if self._steady_since is None:
                 self._steady_since = m.t
