@@ -84,6 +84,7 @@ class Ekf:
         self._G = np.vstack([np.eye(n), self.H])
         self._xl_pred = self.x.tolist()
         self.J = np.zeros((n + m, n + m))             # joint covariance of [x_pred; y], in place each step
+        self._GP = np.zeros((n + m, n))               # G P, in place each step
         # L = [I | -K] (K's columns at the accepted channels); _LJ = [L J; v^T], v = [x_pred; -r]:
         # _LJ L^T = [L J L^T; (L v)^T] = [P; (x_pred + K r)^T], the covariance and the state in one product
         self._L = np.zeros((n, n + m))
@@ -167,7 +168,7 @@ class Ekf:
             self._Qj = self._Qj_unit * dt
             self._Qj += self._Rj
             self._dt_last = dt
-        J = np.dot(np.dot(G, self.P), self._GT, self.J)
+        J = np.dot(np.dot(G, self.P, self._GP), self._GT, self.J)    # into buffers: ~0.8 us less a product
         J += self._Qj
 
     def _channel_set(self, used: tuple) -> tuple:
