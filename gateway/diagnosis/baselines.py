@@ -42,7 +42,7 @@ from gateway.estimation.model import HEALTH, ApuModel, ModelParams
 from gateway.records import MeasurementVector
 
 
-@dataclass
+@dataclass(slots=True)
 class BaselineStep:
     t: float
     score: float
