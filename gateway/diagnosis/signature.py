@@ -133,17 +133,20 @@ class SignatureTracker:
         self.steps = np.array([setpoint_step_rpm, load_step_kw, bleed_step_pct])
         self._steps = (float(setpoint_step_rpm), float(load_step_kw), float(bleed_step_pct))
         self._inv_scale = 1.0 / self.scale
+        # step() works on plain Python lists of the 7 components: numpy's per-call overhead dominates on
+        # arrays this small, and + - * / on Python floats give the same float64 bits as numpy's elementwise ones
+        self._inv_scale_l = self._inv_scale.tolist()
         self.freeze_below_healthy = freeze_below_healthy
         self.warmup_s = warmup_s
         self.settle_s = settle_s
         self._t0: float | None = None
-        self.reference: np.ndarray | None = None
+        self._ref: list | None = None        # theta_ref (the `reference` property gives it as an array)
         self.signature = np.zeros(len(SIGNATURE_NAMES))
         self._u_last: tuple | None = None
         self._mode_last = None
         self._transient_until = -math.inf
         self._settle_until = -math.inf
-        self._carry = np.zeros(len(SIGNATURE_NAMES))
+        self._carry = [0.0] * len(SIGNATURE_NAMES)
         self.carry_over = carry_over
         self.transient = True
         # operating-point model of the healthy health parameters: theta ~ C phi, phi = [1, L/100, B/100],
@@ -154,7 +157,7 @@ class SignatureTracker:
         self._Bm = np.zeros((3, len(SIGNATURE_NAMES)))
         self._n = 0
         self._k = 0
-        self._pre: tuple | None = None       # (phi, reference) just before the last step
+        self._pre: tuple | None = None       # (phi, reference list) just before the last step
         self.in_hold = False                 # a steady-mode operating-point hold (not the start)
         # per component, the reference's time constant in a hold whose speed set point did not change
         # (a load or bleed step at governed speed moves the EGT mismatch and the speed offset, not the
@@ -165,29 +168,33 @@ class SignatureTracker:
         self._hold_dt = -1.0
         self._dz_cmd = -1.0                  # the command the fuel dead zone self._dz was computed for
         self._dz = 0.0
-        self._hold_gain = np.zeros(len(SIGNATURE_NAMES))
+        self._hold_gain = [0.0] * len(SIGNATURE_NAMES)   # 1 - exp(-dt / tau_ref_hold_s) for dt = _hold_dt
         self.fuel_command_resolution_pct = float(fuel_command_resolution_pct)
         self._i_fuel = SIGNATURE_NAMES.index("fuel_metering")
         self._fuel_scale = float(self.scale[self._i_fuel])
-        self._theta = np.zeros(len(SIGNATURE_NAMES))   # health parameters + delivered fuel flow, this step
         # (t, fuel_excess deviation) over the last fuel_carry_lookback_s: the fuel carried across a step is the
         # deviation from before the governor began answering it (the step reaches us one APU_Control cycle late)
         self.fuel_carry_lookback_s = float(fuel_carry_lookback_s)
         self._fuel_hist: deque = deque()
 
+    @property
+    def reference(self) -> np.ndarray | None:
+        """theta_ref as a new float64 array (None before the first step); the tracker keeps it as a list."""
+        return None if self._ref is None else np.array(self._ref)
+
     def step(self, t: float, dt: float, x: np.ndarray, u, p_healthy: float) -> np.ndarray:
-        """u: the inputs as a list or an array (read, not kept)."""
-        theta = self._theta
-        theta[:N_HEALTH] = x[HEALTH]
-        theta[N_HEALTH] = x[IW]
+        """u: the inputs as a list or an array (read, not kept). Returns the signature, a new array."""
+        xl = x.tolist()
+        theta = xl[HEALTH]                  # health parameters + delivered fuel flow, this step
+        theta.append(xl[IW])
         ul = u if type(u) is list else u.tolist()   # plain floats: cheaper than numpy scalars here
         mode = ul[U_MODE]
         sp, load, bleed = ul[U_SP], ul[U_LOAD], ul[U_BLEED]
         last = self._u_last
-        ref = self.reference
+        ref = self._ref
         if ref is not None:
             h = self._fuel_hist
-            h.append((t, theta.item(N_HEALTH) - ref.item(N_HEALTH)))
+            h.append((t, theta[N_HEALTH] - ref[N_HEALTH]))
             lb = t - self.fuel_carry_lookback_s
             while len(h) > 1 and h[1][0] <= lb:
                 h.popleft()
@@ -199,10 +206,11 @@ class SignatureTracker:
                     self._hold_speed = False
                 if abs(sp - last[0]) > d_sp:
                     self._hold_speed = True
-                if t >= self._transient_until and self.reference is not None:
-                    self._carry = theta - self.reference        # the deviation built up before the step
+                if t >= self._transient_until and ref is not None:
+                    # the deviation built up before the step
+                    self._carry = [a - r for a, r in zip(theta, ref)]
                     self._carry[N_HEALTH] = self._fuel_hist[0][1]
-                    self._pre = (np.array([1.0, last[1] / 100.0, last[2] / 100.0]), self.reference.copy())
+                    self._pre = (np.array([1.0, last[1] / 100.0, last[2] / 100.0]), list(ref))
                 self._transient_until = t + self.transient_hold_s
                 self._u_last = (sp, load, bleed)
         if mode != self._mode_last and mode in STEADY_MODES and self._mode_last not in STEADY_MODES:
@@ -214,41 +222,45 @@ class SignatureTracker:
         self.transient = t < self._transient_until or not steady
         # a steady-mode hold ended with this sample: the operating-point model may move the reference
         hold_ended = self.in_hold and not self.transient and self.op_predict_max > 0.0
-        if self.reference is None:
-            self.reference = theta.copy()
+        if ref is None:
+            ref = list(theta)
             self._t0 = t
         if t - self._t0 < self.warmup_s or not steady or t < self._settle_until:
             # converging from the first sample, or starting / shutting down: the schedules are
             # least exact there and the catalogued faults (but hung_start) are steady-state
             # ones, so the reference follows the health estimates at once
-            self.reference[:] = theta
+            ref = list(theta)
         elif t < self._transient_until and self.carry_over:
             # operating-point step: the mismatch moves with it, so the reference follows theta,
             # less the deviation accumulated before the step (a fault's progress survives it)
-            self.reference[:] = theta - self._carry
+            ref = [a - c for a, c in zip(theta, self._carry)]
         elif p_healthy >= self.freeze_below_healthy:
             if hold_ended:
                 self._predicted_shift(load, bleed)       # the reference the operating point implies
-            ref = self.reference
+                ref = self._ref
+            # ref + (theta - ref) gain, per component, as numpy's ref += (theta - ref) * gain did
             if self.transient and not self._hold_speed:
                 if dt != self._hold_dt:                  # the gains for this dt (nearly always the last one)
                     self._hold_dt = dt
-                    self._hold_gain = 1.0 - np.exp(-dt / self.tau_ref_hold_s)
-                ref += (theta - ref) * self._hold_gain
+                    self._hold_gain = (1.0 - np.exp(-dt / self.tau_ref_hold_s)).tolist()   # numpy's exp, as before
+                ref = [r + (a - r) * g for a, r, g in zip(theta, ref, self._hold_gain)]
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
-                ref += (theta - ref) * (1.0 - math.exp(-dt / tau))
+                g = 1.0 - math.exp(-dt / tau)
+                ref = [r + (a - r) * g for a, r in zip(theta, ref)]
         elif hold_ended:
             # a hold ends while a fault is being detected: the health references stay frozen, the fuel flow's
             # moves to what the new operating point implies (it carried the fuel through the hold, and with
             # it any excess a fault built up meanwhile)
             self._predicted_shift(load, bleed, fuel_only=True)
+            ref = self._ref
+        # (every branch above left ref a list of its own or self._ref unchanged: it may be written in place)
         if steady and t < self._transient_until and t - self._t0 >= self.warmup_s and t >= self._settle_until:
             # the delivered fuel is set by the operating point (a load or bleed step moves it by tens of kg/h,
             # the governor's response takes seconds), so a frozen reference would turn every step into a fuel
             # excess: through a hold its reference is the fuel flow less the deviation built up before the
             # step, whatever P(healthy) (a fault's fuel excess is carried over, not absorbed)
-            self.reference[N_HEALTH] = theta.item(N_HEALTH) - self._carry.item(N_HEALTH)
+            ref[N_HEALTH] = theta[N_HEALTH] - self._carry[N_HEALTH]
         if steady and not self.transient and self.op_predict_max > 0.0 and p_healthy >= self.op_learn_p_healthy \
                 and t - self._t0 >= self.warmup_s and t >= self._settle_until:
             self._k += 1
@@ -258,9 +270,9 @@ class SignatureTracker:
                 self._Bm += np.outer(phi, theta)
                 self._n += 1
         self.in_hold = steady and self.transient
-        self.reference[I_ACCEL] = 0.0
-        sig = theta - self.reference
-        sig *= self._inv_scale
+        ref[I_ACCEL] = 0.0
+        self._ref = ref
+        sig = [(a - r) * c for a, r, c in zip(theta, ref, self._inv_scale_l)]
         if sig[I_ACCEL] < 0.0:
             sig[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
         res = self.fuel_command_resolution_pct
@@ -276,13 +288,14 @@ class SignatureTracker:
                     self._dz = res / ((cmd - 0.5 * res) * self._fuel_scale)
                 dz = self._dz
                 i = self._i_fuel
-                v = sig.item(i)
+                v = sig[i]
                 if v > dz:
                     sig[i] = v - dz
                 elif v < -dz:
                     sig[i] = v + dz
                 else:
                     sig[i] = 0.0
+        sig = np.array(sig)         # a new array each step: the step records keep it
         self.signature = sig
         return sig
 
@@ -294,6 +307,7 @@ class SignatureTracker:
         if self._pre is None or self._n < 20:
             return
         phi_pre, ref_pre = self._pre
+        ref_pre = np.array(ref_pre)
         phi = np.array([1.0, load / 100.0, bleed / 100.0])
         n = self._n
         mean = self._A[0] / n
@@ -307,6 +321,6 @@ class SignatureTracker:
         if v <= self.op_predict_max:
             shifted = ref_pre + (phi - phi_pre) @ C
             if fuel_only:                        # a fault is being detected: the health references stay
-                self.reference[N_HEALTH] = shifted[N_HEALTH]
+                self._ref[N_HEALTH] = shifted.item(N_HEALTH)
             else:
-                self.reference[:] = shifted
+                self._ref = shifted.tolist()
