@@ -117,6 +117,37 @@ START_MODES = (1.0, 2.0)           # START, ACCEL (gateway.contract.MODES)
 STEADY_MODES = (3.0, 4.0, 5.0)     # RUN, LOAD, COOLDOWN (at speed, unloaded)
 
 
+# The per-step arithmetic on the 7 components, written out. On lists of 7 floats a comprehension's call,
+# zip and iteration cost CPython 3.11 more than its arithmetic (and about as much as numpy's per-call
+# overhead on 7-element arrays); each expression is evaluated as numpy evaluated it elementwise before
+# (the same operations in the same order, so the same float64 bits). A length other than 7 fails to unpack.
+
+def _follow(theta: list, ref: list, g: float) -> list:
+    """ref + (theta - ref) g per component, one gain."""
+    a0, a1, a2, a3, a4, a5, a6 = theta
+    r0, r1, r2, r3, r4, r5, r6 = ref
+    return [r0 + (a0 - r0) * g, r1 + (a1 - r1) * g, r2 + (a2 - r2) * g, r3 + (a3 - r3) * g,
+            r4 + (a4 - r4) * g, r5 + (a5 - r5) * g, r6 + (a6 - r6) * g]
+
+
+def _follow_each(theta: list, ref: list, gains: list) -> list:
+    """ref + (theta - ref) g per component, a gain each."""
+    a0, a1, a2, a3, a4, a5, a6 = theta
+    r0, r1, r2, r3, r4, r5, r6 = ref
+    g0, g1, g2, g3, g4, g5, g6 = gains
+    return [r0 + (a0 - r0) * g0, r1 + (a1 - r1) * g1, r2 + (a2 - r2) * g2, r3 + (a3 - r3) * g3,
+            r4 + (a4 - r4) * g4, r5 + (a5 - r5) * g5, r6 + (a6 - r6) * g6]
+
+
+def _scaled_deviation(theta: list, ref: list, inv_scale: list) -> list:
+    """(theta - ref) / scale per component, as (theta - ref) * (1 / scale)."""
+    a0, a1, a2, a3, a4, a5, a6 = theta
+    r0, r1, r2, r3, r4, r5, r6 = ref
+    c0, c1, c2, c3, c4, c5, c6 = inv_scale
+    return [(a0 - r0) * c0, (a1 - r1) * c1, (a2 - r2) * c2, (a3 - r3) * c3,
+            (a4 - r4) * c4, (a5 - r5) * c5, (a6 - r6) * c6]
+
+
 class SignatureTracker:
     """Keeps theta_ref and turns the EKF's health estimates into the signature s_k."""
 
@@ -238,16 +269,14 @@ class SignatureTracker:
             if hold_ended:
                 self._predicted_shift(load, bleed)       # the reference the operating point implies
                 ref = self._ref
-            # ref + (theta - ref) gain, per component, as numpy's ref += (theta - ref) * gain did
             if self.transient and not self._hold_speed:
                 if dt != self._hold_dt:                  # the gains for this dt (nearly always the last one)
                     self._hold_dt = dt
                     self._hold_gain = (1.0 - np.exp(-dt / self.tau_ref_hold_s)).tolist()   # numpy's exp, as before
-                ref = [r + (a - r) * g for a, r, g in zip(theta, ref, self._hold_gain)]
+                ref = _follow_each(theta, ref, self._hold_gain)
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
-                g = 1.0 - math.exp(-dt / tau)
-                ref = [r + (a - r) * g for a, r in zip(theta, ref)]
+                ref = _follow(theta, ref, 1.0 - math.exp(-dt / tau))
         elif hold_ended:
             # a hold ends while a fault is being detected: the health references stay frozen, the fuel flow's
             # moves to what the new operating point implies (it carried the fuel through the hold, and with
@@ -272,7 +301,7 @@ class SignatureTracker:
         self.in_hold = steady and self.transient
         ref[I_ACCEL] = 0.0
         self._ref = ref
-        sig = [(a - r) * c for a, r, c in zip(theta, ref, self._inv_scale_l)]
+        sig = _scaled_deviation(theta, ref, self._inv_scale_l)
         if sig[I_ACCEL] < 0.0:
             sig[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
         res = self.fuel_command_resolution_pct
