@@ -141,3 +141,23 @@ def test_the_fuel_carried_over_a_step_is_from_before_the_governor_answered():
     hold = (t > 40.5) & (t < 46.0)
     assert late[hold].min() > 0.5                              # the carry took the first kg/h of the step
     assert np.abs(early[hold]).max() < 0.05
+
+
+def test_each_step_returns_a_new_float64_signature_that_later_steps_leave_alone():
+    # the step records keep the returned arrays; the tracker works on lists and hands out arrays
+    tr = _tracker(7.0)
+    assert tr.reference is None
+    kept = []
+    for k in range(400):
+        x = np.zeros(N_STATE)
+        x[5:] = 0.01 * k
+        u = [4.0, 50500.0, 50.0, 30.0 if k < 300 else 60.0, 0.0, 0.0, 288.15, 101.325, -1.0]
+        s = tr.step(k * 0.02, 0.02, x, u, 1.0)
+        assert type(s) is np.ndarray and s.dtype == np.float64 and s.shape == (7,)
+        assert tr.signature is s
+        kept.append((s, s.copy()))
+    assert all(a is not b for (a, _), (b, _) in zip(kept, kept[1:]))
+    assert all(np.array_equal(s, c) for s, c in kept)
+    ref = tr.reference
+    assert type(ref) is np.ndarray and ref.dtype == np.float64 and ref.shape == (7,)
+    assert ref[4] == 0.0                                  # accel_deficit's reference is 0
