@@ -124,16 +124,17 @@ class Ekf:
         self.__dict__.update(state)
         self._views()
 
-    _VIEWS = ("_GT", "_S", "_HP", "_S_diag", "_L_gain")
+    _VIEWS = ("_GT", "_S", "_HP", "_S_diag", "_L_gain", "_LT", "_LJ_top")
 
     def _views(self) -> None:
         """Views into the step's buffers, made once: G^T, J's blocks S and H P and S's diagonal, L's
-        gain columns."""
+        gain columns, L^T and the top n rows of [L J; v^T]."""
         n = N_STATE
         self._GT = self._G.T
         self._S, self._HP = self.J[n:, n:], self.J[n:, :n]
         self._S_diag = self._S.diagonal()
         self._L_gain = self._L[:, n:]
+        self._LT, self._LJ_top = self._L.T, self._LJ[:n]
 
     @property
     def F(self) -> np.ndarray:
@@ -268,10 +269,10 @@ class Ekf:
         if info != 0:
             raise np.linalg.LinAlgError(f"innovation covariance not positive definite (info {info})")
         np.negative(KT.T, self._L_gain)
-        L, LJ = self._L, self._LJ
-        np.dot(L, self.J, LJ[:n])
+        LJ = self._LJ
+        np.dot(self._L, self.J, self._LJ_top)
         LJ[n] = v
-        out = np.dot(LJ, L.T)
+        out = np.dot(LJ, self._LT)
         self.P = out[:n]
         self.x = out[n]
 
