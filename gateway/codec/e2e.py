@@ -57,8 +57,13 @@ def protect(payload: bytearray, data_id: int, counter: int) -> bytearray:
 
 
 def crc_ok(payload: bytes | bytearray, data_id: int) -> bool:
-    if len(payload) == 8:  # the DBC's frames
-        return payload[0] == _crc8h2f_of_frame8(payload, data_id)
+    if len(payload) == 8:  # the DBC's frames, every received frame: _crc8h2f_of_frame8 inlined (a call less)
+        t2 = CRC8H2F_TABLE2
+        c = t2[((0xFF ^ payload[1]) << 8) | payload[2]]
+        c = t2[((c ^ payload[3]) << 8) | payload[4]]
+        c = t2[((c ^ payload[5]) << 8) | payload[6]]
+        c = t2[((c ^ payload[7]) << 8) | (data_id & 0xFF)]
+        return payload[0] == c ^ 0xFF
     return len(payload) >= 2 and payload[0] == crc8h2f(memoryview(payload)[1:], data_id)
 
 
@@ -97,14 +102,17 @@ class CounterMonitor:
         self.repeats: dict[str, int] = {}
 
     def check(self, name: str, counter: int) -> str | None:
-        prev = self.last.get(name)
-        self.last[name] = counter
+        last = self.last
+        prev = last.get(name)
+        last[name] = counter
         if prev is None:
             return None
-        gap = counter_gap(prev, counter)
-        if gap == 0:
+        # counter_gap(prev, counter), inlined for the common case (every received frame): in sequence
+        d = (counter - prev) & 0x0F
+        if d == 1:
             self.repeats[name] = 0
             return None
+        gap = counter_gap(prev, counter)
         if gap == -1:
             self.repeats[name] = self.repeats.get(name, 0) + 1
             return "counter_repeat"
