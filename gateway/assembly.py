@@ -66,11 +66,14 @@ class Assembler:
 
     def add(self, frame: DecodedFrame) -> MeasurementVector | None:
         """Take a decoded, checked frame; return a vector when this frame completes a step."""
-        targets = self._targets.get(frame.name)
+        return self.add_values(frame.name, frame.t, frame.values)
+
+    def add_values(self, name: str, t: float, vals: dict) -> MeasurementVector | None:
+        """`add` of a frame given as its message name, time and decoded values (the pipeline's
+        per-frame call: it has these from FastDecoder.decode_fields, without a DecodedFrame)."""
+        targets = self._targets.get(name)
         if targets is None:
             return None
-        t = frame.t
-        vals = frame.values
         for sig, values, times, idx in targets:
             v = vals.get(sig)
             if v is None:

@@ -222,23 +222,24 @@ class Pipeline:
         st = self.stats
         st.frames_rx += 1
         t = msg.timestamp
+        now = self.now
         time_ok = True
         if t - t != 0.0:  # NaN or infinite: kept in the log and checked, but unusable for anything timed
             st.errors["timestamp_invalid"] += 1
             time_ok = False
-            t = self.now
-        elif self.now != _NEG_INF and abs(t - self.now) > self.max_gap_s:
+            t = now
+        elif abs(t - now) > self.max_gap_s and now != _NEG_INF:   # (the test that fails per frame first)
             # A jump of the time base. One frame stamped far off (a corrupted timestamp) must not move
             # the clock for good (its checks still run, its values are not used); a new time base
             # (the ECU restarted, logs concatenated) is believed when the next frame confirms it.
             cand = self._epoch_candidate
             if cand is None or abs(t - cand) > self.max_gap_s:
                 self._epoch_candidate = t
-                st.errors["timestamp_backwards" if t < self.now else "timestamp_jump"] += 1
+                st.errors["timestamp_backwards" if t < now else "timestamp_jump"] += 1
                 time_ok = False
             else:
                 self._new_time_base(t)
-        now = self.now
+                now = self.now
         if time_ok:
             self._epoch_candidate = None
             if t < now - 1e-3:
@@ -251,48 +252,48 @@ class Pipeline:
         if msg.is_remote_frame:
             st.errors["remote_frame"] += 1
             return self._schedule(now)
-        fid = msg.arbitration_id
-        ext = msg.is_extended_id
-        if (fid, ext) in self.own_ids:
+        key = (msg.arbitration_id, msg.is_extended_id)   # one tuple for both lookups
+        if key in self.own_ids:
             st.clashes += 1
-            self.event(t, "id_clash", f"frame 0x{fid:X} on one of the gateway's own ids "
+            self.event(t, "id_clash", f"frame 0x{msg.arbitration_id:X} on one of the gateway's own ids "
                                        "from another node (spoofing or id clash); ignored")
             return self._schedule(now)
-        frame = self.decoder.decode(fid, ext, msg.data, t)
-        if frame is None:
+        fields = self.decoder.decode_fields(key, msg.data)
+        if fields is None:
             st.unknown_ids += 1
             st.errors["unknown_id"] += 1
             return self._schedule(now)
-        name = frame.name
+        name, values, invalid, problem, counter = fields
         st.per_message[name] += 1
         ecu = name in self.ecu_names
         if ecu and msg.is_fd:
             st.errors["fd_unexpected"] += 1
             return self._schedule(now)
-        if frame.problem is not None:
-            st.errors[frame.problem] += 1
+        if problem is not None:
+            st.errors[problem] += 1
             return self._schedule(now)
-        if frame.counter is not None:
-            kind = self.counters.check(name, frame.counter)
+        if counter is not None:
+            kind = self.counters.check(name, counter)
             if kind is not None:
                 st.errors[kind] += 1
                 if kind == "counter_repeat":
                     # a repeated frame carries no new sample; a stuck counter is a frozen ECU
                     return self._schedule(now)
-        if frame.invalid:
-            for kind in frame.invalid.values():
+        if invalid:
+            for kind in invalid.values():
                 st.errors[kind] += 1
         if not time_ok:
             return self._schedule(now)
         st.decoded += 1
         if ecu:
             self.last_good[name] = t
-        vector = self.assembler.add(frame)
-        if vector is None:
-            return self._schedule(now)
-        out = self._step(vector)
-        out.extend(self._schedule(self.now))
-        return out
+        vector = self.assembler.add_values(name, t, values)
+        if vector is not None:
+            out = self._step(vector)
+            out.extend(self._schedule(self.now))
+            return out
+        # the common end (no step): _schedule's first test inlined, as most frames have nothing due
+        return self._schedule(now) if now >= self._wake else []
 
     def _new_time_base(self, t: float) -> None:
         """Frame time jumped and the jump was confirmed: restart everything that is timed by it."""

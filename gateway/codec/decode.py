@@ -123,26 +123,33 @@ class FastDecoder:
         return self.plans.get((frame_id, extended))
 
     def decode(self, frame_id: int, extended: bool, data: bytes | bytearray, t: float) -> DecodedFrame | None:
-        plan = self.plans.get((frame_id, extended))
+        fields = self.decode_fields((frame_id, extended), data)
+        if fields is None:
+            return None
+        name, values, invalid, problem, counter = fields
+        return DecodedFrame(name, frame_id, t, values, invalid, problem, counter)
+
+    def decode_fields(self, key: tuple[int, bool], data: bytes | bytearray) -> tuple | None:
+        """`decode` without the DecodedFrame, for the pipeline's per-frame path (a tuple costs a
+        third of the dataclass): (name, values, invalid, problem, counter) of the frame whose
+        (frame id, extended) is `key`, None for an id the DBC lacks."""
+        plan = self.plans.get(key)
         if plan is None:
             return None
         if len(data) != plan.length:
-            return DecodedFrame(plan.name, frame_id, t, {}, {}, "dlc")
+            return plan.name, {}, {}, "dlc", None
         counter = None
         if plan.data_id is not None:
             if not _crc_ok(data, plan.data_id):
-                return DecodedFrame(plan.name, frame_id, t, {}, {}, "crc", data[1] & 0x0F)
+                return plan.name, {}, {}, "crc", data[1] & 0x0F
             counter = data[1] & 0x0F
         if plan.fast:  # the common case: one call of the message's straight-line unpacker
             values: dict = {}
             invalid: dict = {}
             plan.unpack(int.from_bytes(data, "little"), values, invalid)
-            return DecodedFrame(plan.name, frame_id, t, values, invalid, None, counter)
-        out = DecodedFrame(plan.name, frame_id, t, {}, {}, None, counter)
+            return plan.name, values, invalid, None, counter
         try:
             decoded = plan.message.decode(bytes(data), decode_choices=False, scaling=True)
         except Exception:  # cantools raises several types on a payload that does not fit
-            out.problem = "decode_error"
-            return out
-        out.values = {k: float(v) for k, v in decoded.items()}
-        return out
+            return plan.name, {}, {}, "decode_error", counter
+        return plan.name, {k: float(v) for k, v in decoded.items()}, {}, None, counter
