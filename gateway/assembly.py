@@ -95,8 +95,10 @@ class Assembler:
         (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
         yl = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vy, ty, ly)]
         ul = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vu, tu, lu)]
-        aux = {name: (v if t - tm <= lim and v == v else None)
-               for name, v, tm, lim in zip(AUX_NAMES, va, ta, la)}
+        aux = {}
+        for name, v, tm, lim in zip(AUX_NAMES, va, ta, la):  # a loop: for one channel, cheaper than a comprehension
+            aux[name] = v if t - tm <= lim and v == v else None
         y, u = np.array(yl), np.array(ul)
-        return MeasurementVector(t, y, y == y, u, u == u, aux,
-                                 (yl, [v == v for v in yl], ul, [v == v for v in ul]))
+        valid, u_valid = y == y, u == u
+        # the valid lists from the arrays (tolist: Python bools) cost half a comprehension over the values
+        return MeasurementVector(t, y, valid, u, u_valid, aux, (yl, valid.tolist(), ul, u_valid.tolist()))
