@@ -504,7 +504,7 @@ class Pipeline:
         """Periodic work due at frame time t."""
         if t < self._wake:  # nothing falls due before the earliest deadline: the common case, per frame
             return []
-        if t == -math.inf:
+        if t == _NEG_INF:
             return []
         if t >= self._comm_next:
             self._comm_next = t + 0.01

@@ -80,7 +80,8 @@ class _MessagePlan:
         lines = ["def unpack(w, values, invalid):"]
         for s in self.signals:
             key = repr(s.name)
-            lines.append(f"    r = (w >> {int(s.start)}) & {int(s.mask)}")
+            shifted = f"(w >> {int(s.start)})" if s.start else "w"
+            lines.append(f"    r = {shifted} & {int(s.mask)}")
             if s.keep_raw:
                 lines.append(f"    values[{key}] = r")
                 continue
@@ -91,9 +92,15 @@ class _MessagePlan:
                 ind = "        "
             else:
                 ind = "    "
-            lines.append(f"{ind}v = r * {s.factor!r} + {s.offset!r}")
+            # r is >= 0, so with a positive factor r * factor is >= +0.0: adding an offset of 0 changes
+            # nothing, and v >= offset, so the minimum test cannot fail where the offset meets it
+            positive = s.factor > 0
+            if positive and s.offset == 0.0:
+                lines.append(f"{ind}v = r * {s.factor!r}")
+            else:
+                lines.append(f"{ind}v = r * {s.factor!r} + {s.offset!r}")
             conds = []
-            if s.minimum is not None:
+            if s.minimum is not None and not (positive and s.offset >= s.minimum - 1e-9):
                 conds.append(f"v < {s.minimum - 1e-9!r}")
             if s.maximum is not None:
                 conds.append(f"v > {s.maximum + 1e-9!r}")
