@@ -92,11 +92,15 @@ class Assembler:
         return None
 
     def vector(self, t: float) -> MeasurementVector:
+        # Loops, not comprehensions: for 1 to 8 channels a comprehension's own function call (3.11)
+        # costs more than the appends. A value is used while younger than its limit, else NaN.
         (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
-        yl = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vy, ty, ly)]
-        ul = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vu, tu, lu)]
-        aux = {}
-        for name, v, tm, lim in zip(AUX_NAMES, va, ta, la):  # a loop: for one channel, cheaper than a comprehension
+        yl, ul, aux = [], [], {}
+        for v, tm, lim in zip(vy, ty, ly):
+            yl.append(v if t - tm <= lim else _NAN)
+        for v, tm, lim in zip(vu, tu, lu):
+            ul.append(v if t - tm <= lim else _NAN)
+        for name, v, tm, lim in zip(AUX_NAMES, va, ta, la):
             aux[name] = v if t - tm <= lim and v == v else None
         y, u = np.array(yl), np.array(ul)
         valid, u_valid = y == y, u == u
