@@ -175,6 +175,7 @@ class Pipeline:
         self.log = None                # the shell's McapLog, if any: its health shows in stats and heartbeat
         self.diagnoser.set_comm_ok(False, -math.inf)  # no ECU seen yet: COMM_FAULT until it is complete
         self._comm_next = -math.inf    # comm supervision runs every 10 ms of frame time, not per frame
+        self._comm_checked_t = None    # the frame time it last ran at (_update_comm)
         self._wake = -math.inf         # earliest time any periodic work falls due
         self._due_min = -math.inf      # earliest deadline of the periodic frames and stats
         self._register_channels()
@@ -303,6 +304,7 @@ class Pipeline:
         self.last_good.clear()
         self.next_due = {k: None for k in self.periods}
         self._comm_next = -math.inf
+        self._comm_checked_t = None
         self._wake = -math.inf
         self._due_min = -math.inf
         self._stats_prev_t = None
@@ -317,6 +319,7 @@ class Pipeline:
     def _update_comm(self, t: float) -> None:
         """ECU comm is ok when every ECU message had a good frame within the silence timeout and
         no rolling counter is stuck (runs at every step and every 10 ms of frame time)."""
+        self._comm_checked_t = t
         ok = True
         last_good = self.last_good
         timeout = self.silence_timeout
@@ -508,7 +511,10 @@ class Pipeline:
             return []
         if t >= self._comm_next:
             self._comm_next = t + 0.01
-            self._update_comm(t)
+            # After a vector, _step has just run the supervision at this same frame time and nothing
+            # since changed what it reads (last_good, the counters): it would find the same again.
+            if t != self._comm_checked_t:
+                self._update_comm(t)
         if not self.comm_ok and self.health_state != "COMM_FAULT" and self.last_step is not None:
             # no vector comes while the ECU is silent: the health state must still change
             self.health_state = "COMM_FAULT"
