@@ -66,11 +66,14 @@ class Assembler:
 
     def add(self, frame: DecodedFrame) -> MeasurementVector | None:
         """Take a decoded, checked frame; return a vector when this frame completes a step."""
-        targets = self._targets.get(frame.name)
+        return self.add_values(frame.name, frame.t, frame.values)
+
+    def add_values(self, name: str, t: float, vals: dict) -> MeasurementVector | None:
+        """`add` of a frame given as its message name, time and decoded values (the pipeline's
+        per-frame call: it has these from FastDecoder.decode_fields, without a DecodedFrame)."""
+        targets = self._targets.get(name)
         if targets is None:
             return None
-        t = frame.t
-        vals = frame.values
         for sig, values, times, idx in targets:
             v = vals.get(sig)
             if v is None:
@@ -89,11 +92,17 @@ class Assembler:
         return None
 
     def vector(self, t: float) -> MeasurementVector:
+        # Loops, not comprehensions: for 1 to 8 channels a comprehension's own function call (3.11)
+        # costs more than the appends. A value is used while younger than its limit, else NaN.
         (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
-        yl = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vy, ty, ly)]
-        ul = [v if t - tm <= lim else _NAN for v, tm, lim in zip(vu, tu, lu)]
-        aux = {name: (v if t - tm <= lim and v == v else None)
-               for name, v, tm, lim in zip(AUX_NAMES, va, ta, la)}
+        yl, ul, aux = [], [], {}
+        for v, tm, lim in zip(vy, ty, ly):
+            yl.append(v if t - tm <= lim else _NAN)
+        for v, tm, lim in zip(vu, tu, lu):
+            ul.append(v if t - tm <= lim else _NAN)
+        for name, v, tm, lim in zip(AUX_NAMES, va, ta, la):
+            aux[name] = v if t - tm <= lim and v == v else None
         y, u = np.array(yl), np.array(ul)
-        return MeasurementVector(t, y, y == y, u, u == u, aux,
-                                 (yl, [v == v for v in yl], ul, [v == v for v in ul]))
+        valid, u_valid = y == y, u == u
+        # the valid lists from the arrays (tolist: Python bools) cost half a comprehension over the values
+        return MeasurementVector(t, y, valid, u, u_valid, aux, (yl, valid.tolist(), ul, u_valid.tolist()))

@@ -175,6 +175,7 @@ class Pipeline:
         self.log = None                # the shell's McapLog, if any: its health shows in stats and heartbeat
         self.diagnoser.set_comm_ok(False, -math.inf)  # no ECU seen yet: COMM_FAULT until it is complete
         self._comm_next = -math.inf    # comm supervision runs every 10 ms of frame time, not per frame
+        self._comm_checked_t = None    # the frame time it last ran at (_update_comm)
         self._wake = -math.inf         # earliest time any periodic work falls due
         self._due_min = -math.inf      # earliest deadline of the periodic frames and stats
         self._register_channels()
@@ -222,23 +223,24 @@ class Pipeline:
         st = self.stats
         st.frames_rx += 1
         t = msg.timestamp
+        now = self.now
         time_ok = True
         if t - t != 0.0:  # NaN or infinite: kept in the log and checked, but unusable for anything timed
             st.errors["timestamp_invalid"] += 1
             time_ok = False
-            t = self.now
-        elif self.now != _NEG_INF and abs(t - self.now) > self.max_gap_s:
+            t = now
+        elif abs(t - now) > self.max_gap_s and now != _NEG_INF:   # (the test that fails per frame first)
             # A jump of the time base. One frame stamped far off (a corrupted timestamp) must not move
             # the clock for good (its checks still run, its values are not used); a new time base
             # (the ECU restarted, logs concatenated) is believed when the next frame confirms it.
             cand = self._epoch_candidate
             if cand is None or abs(t - cand) > self.max_gap_s:
                 self._epoch_candidate = t
-                st.errors["timestamp_backwards" if t < self.now else "timestamp_jump"] += 1
+                st.errors["timestamp_backwards" if t < now else "timestamp_jump"] += 1
                 time_ok = False
             else:
                 self._new_time_base(t)
-        now = self.now
+                now = self.now
         if time_ok:
             self._epoch_candidate = None
             if t < now - 1e-3:
@@ -251,48 +253,48 @@ class Pipeline:
         if msg.is_remote_frame:
             st.errors["remote_frame"] += 1
             return self._schedule(now)
-        fid = msg.arbitration_id
-        ext = msg.is_extended_id
-        if (fid, ext) in self.own_ids:
+        key = (msg.arbitration_id, msg.is_extended_id)   # one tuple for both lookups
+        if key in self.own_ids:
             st.clashes += 1
-            self.event(t, "id_clash", f"frame 0x{fid:X} on one of the gateway's own ids "
+            self.event(t, "id_clash", f"frame 0x{msg.arbitration_id:X} on one of the gateway's own ids "
                                        "from another node (spoofing or id clash); ignored")
             return self._schedule(now)
-        frame = self.decoder.decode(fid, ext, msg.data, t)
-        if frame is None:
+        fields = self.decoder.decode_fields(key, msg.data)
+        if fields is None:
             st.unknown_ids += 1
             st.errors["unknown_id"] += 1
             return self._schedule(now)
-        name = frame.name
+        name, values, invalid, problem, counter = fields
         st.per_message[name] += 1
         ecu = name in self.ecu_names
         if ecu and msg.is_fd:
             st.errors["fd_unexpected"] += 1
             return self._schedule(now)
-        if frame.problem is not None:
-            st.errors[frame.problem] += 1
+        if problem is not None:
+            st.errors[problem] += 1
             return self._schedule(now)
-        if frame.counter is not None:
-            kind = self.counters.check(name, frame.counter)
+        if counter is not None:
+            kind = self.counters.check(name, counter)
             if kind is not None:
                 st.errors[kind] += 1
                 if kind == "counter_repeat":
                     # a repeated frame carries no new sample; a stuck counter is a frozen ECU
                     return self._schedule(now)
-        if frame.invalid:
-            for kind in frame.invalid.values():
+        if invalid:
+            for kind in invalid.values():
                 st.errors[kind] += 1
         if not time_ok:
             return self._schedule(now)
         st.decoded += 1
         if ecu:
             self.last_good[name] = t
-        vector = self.assembler.add(frame)
-        if vector is None:
-            return self._schedule(now)
-        out = self._step(vector)
-        out.extend(self._schedule(self.now))
-        return out
+        vector = self.assembler.add_values(name, t, values)
+        if vector is not None:
+            out = self._step(vector)
+            out.extend(self._schedule(self.now))
+            return out
+        # the common end (no step): _schedule's first test inlined, as most frames have nothing due
+        return self._schedule(now) if now >= self._wake else []
 
     def _new_time_base(self, t: float) -> None:
         """Frame time jumped and the jump was confirmed: restart everything that is timed by it."""
@@ -302,6 +304,7 @@ class Pipeline:
         self.last_good.clear()
         self.next_due = {k: None for k in self.periods}
         self._comm_next = -math.inf
+        self._comm_checked_t = None
         self._wake = -math.inf
         self._due_min = -math.inf
         self._stats_prev_t = None
@@ -316,6 +319,7 @@ class Pipeline:
     def _update_comm(self, t: float) -> None:
         """ECU comm is ok when every ECU message had a good frame within the silence timeout and
         no rolling counter is stuck (runs at every step and every 10 ms of frame time)."""
+        self._comm_checked_t = t
         ok = True
         last_good = self.last_good
         timeout = self.silence_timeout
@@ -503,11 +507,14 @@ class Pipeline:
         """Periodic work due at frame time t."""
         if t < self._wake:  # nothing falls due before the earliest deadline: the common case, per frame
             return []
-        if t == -math.inf:
+        if t == _NEG_INF:
             return []
         if t >= self._comm_next:
             self._comm_next = t + 0.01
-            self._update_comm(t)
+            # After a vector, _step has just run the supervision at this same frame time and nothing
+            # since changed what it reads (last_good, the counters): it would find the same again.
+            if t != self._comm_checked_t:
+                self._update_comm(t)
         if not self.comm_ok and self.health_state != "COMM_FAULT" and self.last_step is not None:
             # no vector comes while the ECU is silent: the health state must still change
             self.health_state = "COMM_FAULT"

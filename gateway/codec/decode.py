@@ -80,7 +80,8 @@ class _MessagePlan:
         lines = ["def unpack(w, values, invalid):"]
         for s in self.signals:
             key = repr(s.name)
-            lines.append(f"    r = (w >> {int(s.start)}) & {int(s.mask)}")
+            shifted = f"(w >> {int(s.start)})" if s.start else "w"
+            lines.append(f"    r = {shifted} & {int(s.mask)}")
             if s.keep_raw:
                 lines.append(f"    values[{key}] = r")
                 continue
@@ -91,9 +92,15 @@ class _MessagePlan:
                 ind = "        "
             else:
                 ind = "    "
-            lines.append(f"{ind}v = r * {s.factor!r} + {s.offset!r}")
+            # r is >= 0, so with a positive factor r * factor is >= +0.0: adding an offset of 0 changes
+            # nothing, and v >= offset, so the minimum test cannot fail where the offset meets it
+            positive = s.factor > 0
+            if positive and s.offset == 0.0:
+                lines.append(f"{ind}v = r * {s.factor!r}")
+            else:
+                lines.append(f"{ind}v = r * {s.factor!r} + {s.offset!r}")
             conds = []
-            if s.minimum is not None:
+            if s.minimum is not None and not (positive and s.offset >= s.minimum - 1e-9):
                 conds.append(f"v < {s.minimum - 1e-9!r}")
             if s.maximum is not None:
                 conds.append(f"v > {s.maximum + 1e-9!r}")
@@ -123,26 +130,33 @@ class FastDecoder:
         return self.plans.get((frame_id, extended))
 
     def decode(self, frame_id: int, extended: bool, data: bytes | bytearray, t: float) -> DecodedFrame | None:
-        plan = self.plans.get((frame_id, extended))
+        fields = self.decode_fields((frame_id, extended), data)
+        if fields is None:
+            return None
+        name, values, invalid, problem, counter = fields
+        return DecodedFrame(name, frame_id, t, values, invalid, problem, counter)
+
+    def decode_fields(self, key: tuple[int, bool], data: bytes | bytearray) -> tuple | None:
+        """`decode` without the DecodedFrame, for the pipeline's per-frame path (a tuple costs a
+        third of the dataclass): (name, values, invalid, problem, counter) of the frame whose
+        (frame id, extended) is `key`, None for an id the DBC lacks."""
+        plan = self.plans.get(key)
         if plan is None:
             return None
         if len(data) != plan.length:
-            return DecodedFrame(plan.name, frame_id, t, {}, {}, "dlc")
+            return plan.name, {}, {}, "dlc", None
         counter = None
         if plan.data_id is not None:
             if not _crc_ok(data, plan.data_id):
-                return DecodedFrame(plan.name, frame_id, t, {}, {}, "crc", data[1] & 0x0F)
+                return plan.name, {}, {}, "crc", data[1] & 0x0F
             counter = data[1] & 0x0F
         if plan.fast:  # the common case: one call of the message's straight-line unpacker
             values: dict = {}
             invalid: dict = {}
             plan.unpack(int.from_bytes(data, "little"), values, invalid)
-            return DecodedFrame(plan.name, frame_id, t, values, invalid, None, counter)
-        out = DecodedFrame(plan.name, frame_id, t, {}, {}, None, counter)
+            return plan.name, values, invalid, None, counter
         try:
             decoded = plan.message.decode(bytes(data), decode_choices=False, scaling=True)
         except Exception:  # cantools raises several types on a payload that does not fit
-            out.problem = "decode_error"
-            return out
-        out.values = {k: float(v) for k, v in decoded.items()}
-        return out
+            return plan.name, {}, {}, "decode_error", counter
+        return plan.name, {k: float(v) for k, v in decoded.items()}, {}, None, counter
