@@ -19,8 +19,6 @@ import numpy as np
 from gateway.contract import FAULTS, HYPOTHESES
 from gateway.evaluation.metrics import CycleOutcome
 
-FAULT_IDX = [i for i, h in enumerate(HYPOTHESES) if h != "healthy"]
-
 
 @dataclass
 class Protocol:
@@ -98,8 +96,7 @@ def _method_score(step) -> tuple[float, str]:
     """Fault score 1 - P(healthy), the quantity the method's threshold rule tests against beta (a sensor
     fault's probability is spread over several mixture components), and the most probable fault."""
     p = step.posterior_list
-    k = max(FAULT_IDX, key=p.__getitem__)
-    return 1.0 - p[0], HYPOTHESES[k]
+    return 1.0 - p[0], HYPOTHESES[p.index(max(p[1:]), 1)]    # the first of the largest fault probabilities
 
 
 def _baseline_score(out) -> tuple[float, str | None, bool]:

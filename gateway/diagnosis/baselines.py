@@ -60,7 +60,11 @@ class ThresholdBaseline:
     def __init__(self, config: dict):
         bc = _bconf(config)
         self.threshold = float(bc.get("threshold_sigma", 4.0))
-        self.recent: deque = deque(maxlen=int(bc.get("threshold_persist_steps", 25)))
+        self.persist = int(bc.get("threshold_persist_steps", 25))
+        # min over the last `persist` (z, channel) pairs by a monotonic queue (the same minimum as
+        # min() over them, in O(1) a step): (step number, pair), pairs increasing from the front
+        self._window: deque = deque()
+        self._k = 0
         self.model = ApuModel(ModelParams.from_config(config["model"]))
         self.sigma = np.asarray(config["ekf"]["r_sigma"], float)
         self._ul = [float(v) for v in config["ekf"]["u_default"]]     # the inputs, last valid held
@@ -73,7 +77,7 @@ class ThresholdBaseline:
         ul = self._ul
         m.hold_inputs(ul)
         if ul[0] not in STEADY_MODES:
-            self.recent.clear()
+            self._window.clear()
             return BaselineStep(m.t, 0.0, "healthy")          # fixed limits apply in steady running
         key = tuple(ul)
         if key != self._nominal_key:                           # inputs change rarely: one schedule per change
@@ -85,8 +89,15 @@ class ThresholdBaseline:
                 z = abs(y - nom) / sig
                 if z > best:                                   # NaN compares False: skipped
                     best, i = z, j
-        self.recent.append((best, i))
-        score, i = min(self.recent)
+        item = (best, i)
+        window = self._window
+        k = self._k = self._k + 1
+        while window and window[-1][1] >= item:   # an older pair no smaller is never the minimum again
+            window.pop()
+        window.append((k, item))
+        if window[0][0] <= k - self.persist:        # the oldest pair has left the last `persist`
+            window.popleft()
+        score, i = window[0][1]
         decision = _CHANNEL_FAULT[MEASURED_NAMES[i]] if score > self.threshold else "healthy"
         return BaselineStep(m.t, score, decision)
 

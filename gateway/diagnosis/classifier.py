@@ -203,7 +203,7 @@ class RecursiveClassifier:
 
     def decide_threshold(self, beta: float) -> int:
         """The MAP non-healthy hypothesis when 1 - pi_healthy >= beta, else 0 (healthy)."""
-        if 1.0 - self.posterior[0] >= beta:
+        if 1.0 - self.posterior.item(0) >= beta:
             return 1 + int(np.argmax(self.posterior[1:]))
         return 0
 
