@@ -121,12 +121,12 @@ def make_baselines(cfg) -> dict:
 
 
 def _blocks(it, n: int):
-    """The items of `it`, taken from it n at a time."""
+    """Lists of the items of `it`, taken from it n at a time."""
     while True:
         block = list(itertools.islice(it, n))
         if not block:
             return
-        yield from block
+        yield block
 
 
 def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> dict:
@@ -167,10 +167,6 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
             update(m.t, s, named, fired)
 
     pipe.observers.append(observe)
-    # The simulator a block of items at a time (~2 min of a cycle), then the gateway over its frames:
-    # the same frames in the same order as interleaved, and on this CPU ~15 % faster per cycle (each
-    # phase keeps its own code and data in the caches); the block bounds the memory of a long --duration
-    items = _blocks(iter(run), 32768)
     truth = []
     frames = 0
     bus_pair = None
@@ -179,19 +175,23 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
         ch = f"apugw-eval-{os.getpid()}-{spec.index}"
         bus_pair = (can.Bus(interface="virtual", channel=ch, preserve_timestamps=True),
                     can.Bus(interface="virtual", channel=ch, preserve_timestamps=True))
-    on_frame = pipe.on_frame
+    on_frame, add_truth = pipe.on_frame, table1.add_truth
     try:
-        for kind, item in items:
-            if kind == "frame":
-                frames += 1
-                if bus_pair is not None:
-                    bus_pair[0].send(item)
-                    item = bus_pair[1].recv(0)
-                on_frame(item)
-            elif kind == "truth":
-                table1.add_truth(item)
-                if traces:
-                    truth.append(item)
+        # The simulator a block of items at a time (~2 min of a cycle), then the gateway over its frames:
+        # the same frames in the same order as interleaved, and on this CPU ~15 % faster per cycle (each
+        # phase keeps its own code and data in the caches); the block bounds the memory of a long --duration
+        for block in _blocks(iter(run), 32768):
+            for kind, item in block:
+                if kind == "frame":
+                    frames += 1
+                    if bus_pair is not None:
+                        bus_pair[0].send(item)
+                        item = bus_pair[1].recv(0)
+                    on_frame(item)
+                elif kind == "truth":
+                    add_truth(item)
+                    if traces:
+                        truth.append(item)
     finally:
         if bus_pair is not None:
             for b in bus_pair:
