@@ -57,13 +57,8 @@ def protect(payload: bytearray, data_id: int, counter: int) -> bytearray:
 
 
 def crc_ok(payload: bytes | bytearray, data_id: int) -> bool:
-    if len(payload) == 8:  # the DBC's frames, every received frame: _crc8h2f_of_frame8 inlined (a call less)
-        t2 = CRC8H2F_TABLE2
-        c = t2[((0xFF ^ payload[1]) << 8) | payload[2]]
-        c = t2[((c ^ payload[3]) << 8) | payload[4]]
-        c = t2[((c ^ payload[5]) << 8) | payload[6]]
-        c = t2[((c ^ payload[7]) << 8) | (data_id & 0xFF)]
-        return payload[0] == c ^ 0xFF
+    if len(payload) == 8:  # the DBC's frames
+        return payload[0] == _crc8h2f_of_frame8(payload, data_id)
     return len(payload) >= 2 and payload[0] == crc8h2f(memoryview(payload)[1:], data_id)
 
 
