@@ -122,15 +122,7 @@ STEADY_MODES = (3.0, 4.0, 5.0)     # RUN, LOAD, COOLDOWN (at speed, unloaded)
 # overhead on 7-element arrays); each expression is evaluated as numpy evaluated it elementwise before
 # (the same operations in the same order, so the same float64 bits). A length other than 7 fails to unpack.
 
-def _follow(theta: list, ref: list, g: float) -> list:
-    """ref + (theta - ref) g per component, one gain."""
-    a0, a1, a2, a3, a4, a5, a6 = theta
-    r0, r1, r2, r3, r4, r5, r6 = ref
-    return [r0 + (a0 - r0) * g, r1 + (a1 - r1) * g, r2 + (a2 - r2) * g, r3 + (a3 - r3) * g,
-            r4 + (a4 - r4) * g, r5 + (a5 - r5) * g, r6 + (a6 - r6) * g]
-
-
-def _follow_each(theta: list, ref: list, gains: list) -> list:
+def _follow(theta: list, ref: list, gains: list) -> list:
     """ref + (theta - ref) g per component, a gain each."""
     a0, a1, a2, a3, a4, a5, a6 = theta
     r0, r1, r2, r3, r4, r5, r6 = ref
@@ -273,10 +265,10 @@ class SignatureTracker:
                 if dt != self._hold_dt:                  # the gains for this dt (nearly always the last one)
                     self._hold_dt = dt
                     self._hold_gain = (1.0 - np.exp(-dt / self.tau_ref_hold_s)).tolist()   # numpy's exp, as before
-                ref = _follow_each(theta, ref, self._hold_gain)
+                ref = _follow(theta, ref, self._hold_gain)
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
-                ref = _follow(theta, ref, 1.0 - math.exp(-dt / tau))
+                ref = _follow(theta, ref, [1.0 - math.exp(-dt / tau)] * len(theta))
         elif hold_ended:
             # a hold ends while a fault is being detected: the health references stay frozen, the fuel flow's
             # moves to what the new operating point implies (it carried the fuel through the hold, and with
