@@ -5,6 +5,8 @@
 - the ECU goes silent: COMM_FAULT in /apu/health and GW_HealthStatus, NORMAL again when it resumes;
 - the bus fails (recv raises, reopen fails for a while): events bus_error / bus_reopen_failed /
   bus_gap in /gateway/events, COMM_FAULT meanwhile, and the gateway carries on with the new bus;
+  a transmit that finds the interface down does the same (once, however many sends fail), a full
+  transmit queue is only counted;
 - the log fails mid-run (a real full disk: a 64 KiB tmpfs): the gateway keeps transmitting, says so
   in GW_Heartbeat (LogState ERROR) and counts the log errors;
 - `apugw run` in a subprocess (the ECU sender in the same process, so the virtual bus is shared):
@@ -15,6 +17,7 @@ Waits are bounded; no assertion is on speed.
 
 from __future__ import annotations
 
+import errno
 import os
 import signal
 import subprocess
@@ -196,6 +199,64 @@ def test_bus_failure_is_logged_as_a_gap_and_the_gateway_reconnects(tmp_path, vir
     # frames after the reconnect were processed
     assert p.stats.frames_rx > 150 + 100
     assert kinds.index("bus_gap") < len(kinds) - 1 and kinds[-1] == "comm_ok"
+
+
+class SendFailsBus(FlakyBus):
+    """A virtual bus whose sends fail as socketcan's do on a downed interface (ENETDOWN, the errno in
+    CanError.error_code) from the `fail_from`-th send for `fail_for` sends; receiving is untouched (the
+    kernel reports the interface going down to the first call on the socket: here a send)."""
+
+    def __init__(self, channel: str, fail_from: int, fail_for: int):
+        super().__init__(channel, fail_after=None)
+        self.fail_from, self.fail_for, self.sends = fail_from, fail_for, 0
+
+    def send(self, msg, timeout=None):
+        self.sends += 1
+        if self.fail_from <= self.sends < self.fail_from + self.fail_for:
+            raise can.CanOperationError("Failed to transmit: Network is down", errno.ENETDOWN)
+        self.inner.send(msg, timeout)
+
+
+def test_a_transmit_that_finds_the_interface_down_is_a_bus_error_and_one_reconnect(tmp_path, virtual_channel):
+    frames = steady_frames(3.0, seed=7)
+    opened = {"n": 0}
+
+    def factory():
+        opened["n"] += 1
+        # the first bus fails 20 sends in a row from its 30th; the reopened one keeps failing for 5 more
+        # (the interface is still down just after the reopen: counted, not another reconnect)
+        return SendFailsBus(virtual_channel, 30, 20) if opened["n"] == 1 else SendFailsBus(virtual_channel, 1, 5)
+
+    log = McapLog(tmp_path / "tx.mcap")
+    sender = Sender(virtual_channel, frames)
+    p, result = _run_with(virtual_channel, log, sender, factory=factory, max_backoff_s=0.4)
+    ev = list(iter_json(tmp_path / "tx.mcap", "/gateway/events"))
+    kinds = [e["kind"] for e in ev]
+    errors = [e for e in ev if e["kind"] == "bus_error"]
+    assert len(errors) == 1 and "transmit failed" in errors[0]["text"], kinds
+    assert "bus_gap" in kinds, kinds
+    assert result.reconnects == 1 and opened["n"] == 2
+    assert p.stats.tx_errors >= 1 + 5                  # the one that lost the bus and the ones after the reopen
+    assert result.sent > 30                             # and the gateway transmits again
+    health = [h["health_state"] for h in iter_json(tmp_path / "tx.mcap", "/apu/health")]
+    assert health[-1] == "NORMAL", health
+
+
+def test_a_full_transmit_queue_is_counted_and_the_bus_kept(tmp_path, virtual_channel):
+    """ENOBUFS (the queue is full: a busy bus, not a lost one) is a transmit error, not a reconnect."""
+    class QueueFull(SendFailsBus):
+        def send(self, msg, timeout=None):
+            self.sends += 1
+            if self.fail_from <= self.sends < self.fail_from + self.fail_for:
+                raise can.CanOperationError("Failed to transmit: No buffer space available", errno.ENOBUFS)
+            self.inner.send(msg, timeout)
+
+    log = McapLog(tmp_path / "q.mcap")
+    sender = Sender(virtual_channel, steady_frames(2.0, seed=8))
+    p, result = _run_with(virtual_channel, log, sender, factory=lambda: QueueFull(virtual_channel, 10, 5))
+    kinds = [e["kind"] for e in iter_json(tmp_path / "q.mcap", "/gateway/events")]
+    assert "bus_error" not in kinds and result.reconnects == 0, kinds
+    assert p.stats.tx_errors == 5
 
 
 def test_a_log_that_fails_mid_run_does_not_stop_the_gateway_transmitting(tiny_disk, virtual_channel):

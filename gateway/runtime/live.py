@@ -5,10 +5,14 @@ passing of time) to the pipeline, send what it returns. SIGINT and SIGTERM set a
 flag; the loop ends and the log is closed properly. A bus that fails (interface
 down, bus-off, socket error) is reported as COMM_FAULT through the pipeline's
 comm supervision, logged as a gap event, and reopened with exponential backoff.
+It fails when a receive raises, or when a transmit finds the interface gone
+(ENETDOWN, ENODEV, ENXIO: the kernel tells the first call on the socket, which
+may be a send); a full transmit queue (ENOBUFS) is counted, not a failure.
 """
 
 from __future__ import annotations
 
+import errno
 import signal
 import socket
 import struct
@@ -103,6 +107,22 @@ def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopF
     drops_base = 0            # drops of the sockets closed by reconnects
     drops0 = kernel_drops(bus) or 0
     next_drops = time.monotonic() + 0.5
+
+    tx_lost = False           # the bus was lost and no transmit has succeeded since
+
+    def reconnect(what: str, exc: Exception) -> bool:
+        """The bus failed: log it, reopen it (with backoff); False when stopped meanwhile."""
+        nonlocal bus, drops_base, drops0, tx_lost
+        tx_lost = True            # while the interface stays down, its transmit errors are only counted
+        pipeline.event(clock(), "bus_error", f"{what} failed: {exc}; reconnecting")
+        res.reconnects += 1
+        drops_base = pipeline.stats.dropped
+        bus = _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s)
+        if bus is None:
+            return False
+        drops0 = kernel_drops(bus) or 0
+        return True
+
     try:
         while not stop.stop:
             if duration_s is not None and time.monotonic() - wall0 >= duration_s:
@@ -110,13 +130,8 @@ def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopF
             try:
                 msg = bus.recv(timeout=tick_s)
             except (can.CanError, OSError) as exc:
-                pipeline.event(clock(), "bus_error", f"receive failed: {exc}; reconnecting")
-                res.reconnects += 1
-                drops_base = pipeline.stats.dropped
-                bus = _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s)
-                if bus is None:
+                if not reconnect("receive", exc):
                     break
-                drops0 = kernel_drops(bus) or 0
                 continue
             if time.monotonic() >= next_drops:
                 d = kernel_drops(bus)
@@ -137,12 +152,21 @@ def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopF
                     # frames keep coming but time must still pass for the periodic frames
                     out = out + pipeline.tick(now)
                     last_tick = now
+            lost = None
             for f in out:
                 try:
                     bus.send(f)
                     res.sent += 1
-                except (can.CanError, OSError):
+                    tx_lost = False
+                except (can.CanError, OSError) as exc:
                     pipeline.stats.tx_errors += 1
+                    if not tx_lost and _interface_down(exc):
+                        lost = exc
+                        break
+            # The kernel reports an interface going down once per socket, to the first call on it: when
+            # that is a send, the next receive sees nothing wrong, so the send's failure is the bus's
+            if lost is not None and not reconnect("transmit", lost):
+                break
     finally:
         try:
             bus.shutdown()
@@ -151,6 +175,18 @@ def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopF
         pipeline.finish()
     res.wall_s = time.monotonic() - wall0
     return res
+
+
+_DOWN_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)
+
+
+def _interface_down(exc: Exception) -> bool:
+    """A transmit error that means the interface is gone (not a full transmit queue, ENOBUFS: that
+    one is counted and the bus kept). python-can puts the errno in CanError.error_code."""
+    code = getattr(exc, "error_code", None)
+    if code is None:
+        code = getattr(exc, "errno", None)
+    return code in _DOWN_ERRNOS
 
 
 def _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s):
