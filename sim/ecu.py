@@ -101,7 +101,7 @@ def _chunks(width: int) -> list[tuple[int, int]]:
     return [(lo, min(16, width - lo)) for lo in range(0, width, 16)]
 
 
-# can.Message's leading parameters, as frame() and the generated frame functions pass them positionally
+# can.Message's leading parameters, as the generated frame functions pass them positionally
 # (keyword arguments cost more than the rest of its constructor); checked here so that a python-can that
 # reorders them fails at import
 _MESSAGE_ARGS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
@@ -223,7 +223,8 @@ def _code(src: str, name: str):
 
 
 class EcuFrameEncoder:
-    """Encodes the ECU's frames. `due(k)` -> names due at tick k; `frame(name, t, values)` -> can.Message."""
+    """Encodes the ECU's frames. `due(k)` -> names due at tick k; `frame_function(name)` -> f(t, *values) ->
+    can.Message; `payload(name, values)` -> the data bytes of one frame."""
 
     def __init__(self, dbc_path=None, channel: str | None = None) -> None:
         db = load_database(dbc_path)
@@ -253,22 +254,15 @@ class EcuFrameEncoder:
 
     def payload(self, name: str, values: dict[str, float]) -> bytes:
         """The frame's data bytes for physical `values` (every data signal of the message)."""
-        return bytes(self._payload(self.msgs[name], values))
-
-    def _payload(self, m: _Msg, values: dict[str, float]) -> bytearray:
-        return m.pack(*[values[f[0]] for f in m.fields])
-
-    def frame(self, name: str, t: float, values: dict[str, float]) -> can.Message:
         m = self.msgs[name]
-        # positional, in _MESSAGE_ARGS order. A bytearray: can.Message keeps it as its data instead of copying
-        return can.Message(t, m.frame_id, m.is_extended, False, False, self.channel, None, self._payload(m, values))
+        return bytes(m.pack(*[values[f[0]] for f in m.fields]))
 
     def frame_function(self, name: str, order: tuple[str, ...] | None = None) -> Callable[..., can.Message]:
         """f(t, *values) -> the frame of message `name` at time t, on the encoder's channel as of now, for the
         values of the signals named in `order` (default: its data signals in packing order;
-        names it lacks take values it ignores, as frame() ignores extra keys; KeyError for a data signal
-        not in `order`). The per-frame path of a scenario (one call, no dict of values): the same frames as
-        frame(), advancing the same counter."""
+        names it lacks take values it ignores, as payload() ignores extra keys; KeyError for a data signal
+        not in `order`). The per-frame path of a scenario (one call, no dict of values): the same data as
+        payload(), advancing the same counter."""
         m = self.msgs[name]
         return _compile(m, "frame", ("t",), "Message(t, frame_id, is_extended, False, False, channel, None, data)",
                         order, Message=can.Message, frame_id=m.frame_id, is_extended=m.is_extended,

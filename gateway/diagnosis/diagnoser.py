@@ -15,7 +15,7 @@ from gateway.contract import FAULTS, HYPOTHESES
 from gateway.diagnosis.alarms import AlarmLatch, FaultEvent
 from gateway.diagnosis.classifier import GaussianMixtureLikelihood, RecursiveClassifier, transition_matrix
 from gateway.diagnosis.signature import SIGNATURE_NAMES, START_MODES, STEADY_MODES, SignatureTracker
-from gateway.estimation.ekf import Ekf
+from gateway.estimation.ekf import Ekf, std_of
 from gateway.estimation.model import IA, N_STATE, STATE_NAMES, ApuModel, ModelParams
 from gateway.faults.catalogue import FaultCatalogue
 from gateway.records import MeasurementVector
@@ -74,7 +74,7 @@ class DiagnosisStep:
         self.alarms, self.health_state, self.events = alarms, health_state, events
         self.signature, self.signature_loglik = signature, signature_loglik
 
-    std = _MadeOnAccess(lambda s: np.sqrt(np.maximum(s._P.diagonal(), 0.0)))
+    std = _MadeOnAccess(lambda s: std_of(s._P))
     y_pred = _MadeOnAccess(lambda s: np.array(s._lists[0]))
     innovation = _MadeOnAccess(lambda s: np.array(s._lists[1]))
     normalized = _MadeOnAccess(lambda s: np.array(s._lists[2]))

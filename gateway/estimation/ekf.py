@@ -61,6 +61,11 @@ def _h(x: list) -> list:
 _NONE_GATED = [False] * N_MEAS
 
 
+def std_of(P: np.ndarray) -> np.ndarray:
+    """The state's standard deviations, sqrt(diag P) (a round-off negative as 0)."""
+    return np.sqrt(np.maximum(P.diagonal(), 0.0))
+
+
 class Ekf:
     """The filter's state (x, P) and its last step's by-products, in preallocated arrays."""
 
@@ -321,5 +326,5 @@ class Ekf:
         self.update(y, valid)
 
     def std(self) -> np.ndarray:
-        return np.sqrt(np.maximum(self.P.diagonal(), 0.0))
+        return std_of(self.P)
 
