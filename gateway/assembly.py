@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from gateway.codec.decode import DecodedFrame
 from gateway.contract import AUX_NAMES, AUXILIARY, INPUTS, MEASURED, cycle_time_s
 from gateway.records import MeasurementVector
@@ -24,10 +22,10 @@ _NAN = math.nan
 
 
 class Assembler:
-    """Latest value and time per channel in plain lists (y, u, aux order); numpy only for the vector.
+    """Latest value and time per channel in plain lists (y, u, aux order), and the vector as lists.
 
     At ~4 frames per step, per-element numpy assignment and small-array ufuncs cost more than
-    the work: values and times are Python floats, and a vector is three list comprehensions.
+    the work: values and times are Python floats, and a vector is three loops over them.
     """
 
     def __init__(self, db, step_s: float = 0.02, stale_factor: float = 2.5, max_gap_s: float = 5.0):
@@ -93,16 +91,24 @@ class Assembler:
 
     def vector(self, t: float) -> MeasurementVector:
         # Loops, not comprehensions: for 1 to 8 channels a comprehension's own function call (3.11)
-        # costs more than the appends. A value is used while younger than its limit, else NaN.
+        # costs more than the appends. A value is used while younger than its limit, else NaN; it is
+        # valid when used and not NaN (the arrays' y == y). No arrays: the vector makes them if asked.
         (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
-        yl, ul, aux = [], [], {}
+        yl, vl, ul, uvl, aux = [], [], [], [], {}
         for v, tm, lim in zip(vy, ty, ly):
-            yl.append(v if t - tm <= lim else _NAN)
+            if t - tm <= lim:
+                yl.append(v)
+                vl.append(v == v)
+            else:
+                yl.append(_NAN)
+                vl.append(False)
         for v, tm, lim in zip(vu, tu, lu):
-            ul.append(v if t - tm <= lim else _NAN)
+            if t - tm <= lim:
+                ul.append(v)
+                uvl.append(v == v)
+            else:
+                ul.append(_NAN)
+                uvl.append(False)
         for name, v, tm, lim in zip(AUX_NAMES, va, ta, la):
             aux[name] = v if t - tm <= lim and v == v else None
-        y, u = np.array(yl), np.array(ul)
-        valid, u_valid = y == y, u == u
-        # the valid lists from the arrays (tolist: Python bools) cost half a comprehension over the values
-        return MeasurementVector(t, y, valid, u, u_valid, aux, (yl, valid.tolist(), ul, u_valid.tolist()))
+        return MeasurementVector.of_lists(t, yl, vl, ul, uvl, aux)

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from gateway.contract import INPUT_NAMES, MEASURED_NAMES, MODES
 
 
-@dataclass(slots=True)
 class MeasurementVector:
     """One estimator step's worth of measurements, assembled from frames of several rates.
 
@@ -21,24 +18,53 @@ class MeasurementVector:
     u        (8,) INPUT_NAMES order (mode as its raw index); NaN where unknown
     u_valid  (8,) bool, as `valid` for u
     aux      other decoded channels (oil_temp)
+
+    Built from arrays (`MeasurementVector(t, y, valid, u, u_valid)`) or from lists
+    (`MeasurementVector.of_lists`, the assembler's way): the per-step consumers read `lists()`, so
+    the other form is made on its first access (a vector built from lists makes its arrays only
+    if something asks for them; most are never asked).
     """
 
-    t: float
-    y: np.ndarray
-    valid: np.ndarray
-    u: np.ndarray
-    u_valid: np.ndarray
-    aux: dict = field(default_factory=dict)
-    # (y, valid, u, u_valid) as lists, kept by whoever built them (the assembler) or made on the
-    # first call of lists(): the per-step consumers work on Python floats, not numpy scalars
-    _lists: tuple | None = field(default=None, repr=False, compare=False)
+    __slots__ = ("t", "aux", "_y", "_valid", "_u", "_u_valid", "_lists")
+
+    def __init__(self, t: float, y: np.ndarray, valid: np.ndarray, u: np.ndarray, u_valid: np.ndarray,
+                 aux: dict | None = None, _lists: tuple | None = None):
+        self.t, self._y, self._valid, self._u, self._u_valid = t, y, valid, u, u_valid
+        self.aux = {} if aux is None else aux
+        # (y, valid, u, u_valid) as lists, kept by whoever built them or made on the first call of
+        # lists(): the per-step consumers work on Python floats, not numpy scalars
+        self._lists = _lists
+
+    @classmethod
+    def of_lists(cls, t: float, y: list, valid: list, u: list, u_valid: list, aux: dict) -> "MeasurementVector":
+        """A vector from its lists (floats, NaN where not valid; Python bools); arrays on demand."""
+        m = cls.__new__(cls)
+        m.t, m.aux, m._lists = t, aux, (y, valid, u, u_valid)
+        m._y = m._valid = m._u = m._u_valid = None
+        return m
+
+    def _array(self, slot: str, i: int, dtype) -> np.ndarray:
+        a = getattr(self, slot)
+        if a is None:
+            a = np.array(self._lists[i], dtype)
+            setattr(self, slot, a)
+        return a
+
+    y = property(lambda self: self._array("_y", 0, float))
+    valid = property(lambda self: self._array("_valid", 1, bool))
+    u = property(lambda self: self._array("_u", 2, float))
+    u_valid = property(lambda self: self._array("_u_valid", 3, bool))
+
+    def __repr__(self) -> str:
+        y, valid, u, u_valid = self.lists()
+        return f"MeasurementVector(t={self.t!r}, y={y!r}, valid={valid!r}, u={u!r}, u_valid={u_valid!r}, aux={self.aux!r})"
 
     def lists(self) -> tuple[list, list, list, list]:
         """(y, valid, u, u_valid) as lists of floats and bools (the same values as the arrays)."""
         c = self._lists
         if c is None:
-            c = self._lists = (np.asarray(self.y, float).tolist(), np.asarray(self.valid, bool).tolist(),
-                               np.asarray(self.u, float).tolist(), np.asarray(self.u_valid, bool).tolist())
+            c = self._lists = (np.asarray(self._y, float).tolist(), np.asarray(self._valid, bool).tolist(),
+                               np.asarray(self._u, float).tolist(), np.asarray(self._u_valid, bool).tolist())
         return c
 
     def hold_inputs(self, held: list) -> None:
