@@ -107,7 +107,7 @@ from collections import deque
 
 import numpy as np
 
-from gateway.estimation.model import HEALTH, HEALTH_NAMES, IW, U_BLEED, U_CMD, U_LOAD, U_MODE, U_SP
+from gateway.estimation.model import DT_CACHE_SIZE, HEALTH, HEALTH_NAMES, IW, U_BLEED, U_CMD, U_LOAD, U_MODE, U_SP
 
 # the health parameters, then the delivered fuel flow (the EKF's fuel_flow state) against its reference
 SIGNATURE_NAMES: tuple[str, ...] = HEALTH_NAMES + ("fuel_excess",)
@@ -188,10 +188,9 @@ class SignatureTracker:
         self.tau_ref_hold_s = (np.full(len(SIGNATURE_NAMES), float(tau_ref_transient_s)) if tau_ref_hold_s is None
                                else np.asarray(tau_ref_hold_s, float))
         self._hold_speed = False             # the current hold includes a speed set-point change
-        self._hold_dt = -1.0
         self._dz_cmd = -1.0                  # the command the fuel dead zone self._dz was computed for
         self._dz = 0.0
-        self._hold_gain = [0.0] * len(SIGNATURE_NAMES)   # 1 - exp(-dt / tau_ref_hold_s) for dt = _hold_dt
+        self._hold_gains: dict = {}          # dt -> 1 - exp(-dt / tau_ref_hold_s), per component
         self.fuel_command_resolution_pct = float(fuel_command_resolution_pct)
         self._i_fuel = SIGNATURE_NAMES.index("fuel_metering")
         self._fuel_scale = float(self.scale[self._i_fuel])
@@ -262,10 +261,13 @@ class SignatureTracker:
                 self._predicted_shift(load, bleed)       # the reference the operating point implies
                 ref = self._ref
             if self.transient and not self._hold_speed:
-                if dt != self._hold_dt:                  # the gains for this dt (nearly always the last one)
-                    self._hold_dt = dt
-                    self._hold_gain = (1.0 - np.exp(-dt / self.tau_ref_hold_s)).tolist()   # numpy's exp, as before
-                ref = _follow(theta, ref, self._hold_gain)
+                gain = self._hold_gains.get(dt)          # frame times give a handful of distinct dt
+                if gain is None:
+                    gain = (1.0 - np.exp(-dt / self.tau_ref_hold_s)).tolist()   # numpy's exp, as before
+                    if len(self._hold_gains) >= DT_CACHE_SIZE:
+                        self._hold_gains.clear()
+                    self._hold_gains[dt] = gain
+                ref = _follow(theta, ref, gain)
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s
                 ref = _follow(theta, ref, [1.0 - math.exp(-dt / tau)] * len(theta))

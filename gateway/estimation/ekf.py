@@ -48,7 +48,7 @@ import math
 import numpy as np
 from scipy.linalg.lapack import dposv
 
-from gateway.estimation.model import N_MEAS, N_STATE, ApuModel
+from gateway.estimation.model import DT_CACHE_SIZE, N_MEAS, N_STATE, ApuModel
 
 _ALL_VALID = [True] * N_MEAS
 _ALL_CHANNELS = list(range(N_MEAS))
@@ -103,7 +103,7 @@ class Ekf:
         self._used = [False] * m
         self._sets: dict = {}
         self._q_last = None
-        self._dt_last = None
+        self._Qj_of_dt: dict = {}                     # Q_J(dt) of the current q, per dt (see predict)
         self._Rj = np.zeros((n + m, n + m))           # blockdiag(0, R)
         self._Rj[n:, n:] = self.R
         self.nis = 0.0
@@ -165,17 +165,23 @@ class Ekf:
         G = self._G
         self._xl_pred = self.model.f_and_jacobian(G, self.x.tolist(), u, dt)   # x_pred, and G = [F; H F]
         q = self.q_density if q_density is None else q_density
-        # Q_J cached per q array (by identity: replace q_density rather than editing it in place) and dt
+        # Q_J cached per q array (by identity: replace q_density rather than editing it in place) and
+        # per dt: frame times differ by a handful of distinct floats (16 in a 150-s cycle at 50 Hz),
+        # so the same dt comes back nearly every step, though rarely twice in a row
         if q is not self._q_last:
             Hq = self.H * q                            # H diag(q)
             self._Qj_unit = np.block([[np.diag(q), Hq.T], [Hq, np.dot(Hq, self.H.T)]])
-            self._q_last, self._dt_last = q, None
-        if dt != self._dt_last:
-            self._Qj = self._Qj_unit * dt
-            self._Qj += self._Rj
-            self._dt_last = dt
+            self._q_last = q
+            self._Qj_of_dt = {}
+        Qj = self._Qj_of_dt.get(dt)
+        if Qj is None:
+            Qj = self._Qj_unit * dt
+            Qj += self._Rj
+            if len(self._Qj_of_dt) >= DT_CACHE_SIZE:   # jittered times: every dt new, the cache bounded
+                self._Qj_of_dt.clear()
+            self._Qj_of_dt[dt] = Qj
         J = np.dot(np.dot(G, self.P, self._GP), self._GT, self.J)    # into buffers: ~0.8 us less a product
-        J += self._Qj
+        J += Qj
 
     def _channel_set(self, used: tuple) -> tuple:
         """Constants of one set of accepted channels: (their indices as a list, R_a's diagonal, the

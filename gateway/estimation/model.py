@@ -91,6 +91,7 @@ MEAS_ROW = (IN, IT, IP, IW, IV)
 START_MODES = (1.0, 2.0)         # START, ACCEL (gateway.contract.MODES)
 UNFUELLED_MODES = (0.0, 6.0)     # OFF, SHUTDOWN: no fuel, the spool runs down
 P_STD = 101.325  # kPa, ISA sea level
+DT_CACHE_SIZE = 64  # entries of a per-dt cache before it is emptied (timestamps with jitter: every dt new)
 T_STD = 288.15   # K, ISA sea level
 
 
@@ -148,8 +149,7 @@ class ApuModel:
         self.H[3, IW] = 1.0
         self.H[4, IV] = 1.0
         self._curve = np.asarray(self.p.start_curve, float)
-        self._decay_dt: float | None = None     # f_and_jacobian's cache of exp(-dt / tau)
-        self._decay: tuple = ()
+        self._decays: dict = {}                # f_and_jacobian's exp(-dt / tau) per dt
         self._jac_array = None                 # the F array f_and_jacobian last wrote, a view of it and
         self._jac_view = None                  # the flat indices it writes there
         self._jac_flat = self._jac_flat_h = ()
@@ -294,11 +294,14 @@ class ApuModel:
         else:
             nr, dnr = p.nr_min, 0.0
         pr = ul[U_PAMB] / P_STD * T_STD / t_in        # q = W / (Nr pr) with this pr
-        if dt != self._decay_dt:                      # the lags' decays depend on dt alone: once per dt
-            self._decay_dt = dt
-            self._decay = (math.exp(-dt / p.tau_n), math.exp(-dt / p.tau_t), math.exp(-dt / p.tau_p),
-                           math.exp(-dt / p.tau_w), math.exp(-dt / p.tau_v), math.exp(-p.spool_d * dt))
-        en, et, ep, ew, ev, ek = self._decay
+        decay = self._decays.get(dt)                  # the lags' decays depend on dt alone: once per dt
+        if decay is None:
+            decay = (math.exp(-dt / p.tau_n), math.exp(-dt / p.tau_t), math.exp(-dt / p.tau_p),
+                     math.exp(-dt / p.tau_w), math.exp(-dt / p.tau_v), math.exp(-p.spool_d * dt))
+            if len(self._decays) >= DT_CACHE_SIZE:
+                self._decays.clear()
+            self._decays[dt] = decay
+        en, et, ep, ew, ev, ek = decay
         gn, gt, gp, gw, gv = 1.0 - en, 1.0 - et, 1.0 - ep, 1.0 - ew, 1.0 - ev
         # speed target: the start curve while starting, else the set point (speed_target, inlined)
         target, starting = ul[U_SP], False
