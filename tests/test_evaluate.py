@@ -109,3 +109,39 @@ def test_table1_from_vectors_and_steps_equals_rmse_table_on_the_logged_records(e
         assert repr(got) == repr(want)
         assert all(v["n"] > 300 and v["ekf"] < v["raw"] for v in got.values())
     assert len(est) < len(meas) / (every_n - 0.5)                 # estimates logged every n-th step
+
+
+def test_table1_series_takes_truth_records_with_values_missing_as_rmse_table_does():
+    """A truth record may lack a parameter or carry None for it: that parameter's truth series
+    leaves the record out, the others keep it (the same numbers as rmse_table on the records)."""
+    from gateway.config import load_config
+    from gateway.contract import load_database
+    from gateway.evaluation.rmse import Table1Series, rmse_table
+    from gateway.pipeline import CollectingSink, Pipeline
+    from sim.scenario import Scenario, ScenarioRun
+
+    sink = CollectingSink(keep_frames=False, topics={"/apu/measurement", "/apu/estimate"})
+    pipe = Pipeline(load_database(), load_config(), sink, ts_source="recorded")
+    series = Table1Series(estimator_every_n=pipe.estimator_every_n)
+    pipe.observers.append(series.add_step)
+    truth = []
+    for kind, item in ScenarioRun(Scenario(duration_s=30.0, seed=5)):
+        if kind == "frame":
+            pipe.on_frame(item)
+            continue
+        k = len(truth)
+        item = dict(item)
+        if k % 7 == 0:
+            del item["egt"]
+        if k % 11 == 0:
+            item["oil_pressure"] = None
+        if 1000 <= k < 3000:
+            item["rotor_speed"] = float("nan")                 # present: kept, and the RMSE is NaN
+        truth.append(item)
+        series.add_truth(item)
+    pipe.finish()
+    assert any("egt" not in r for r in truth) and any(r["oil_pressure"] is None for r in truth)
+    meas, est = sink.records["/apu/measurement"], sink.records["/apu/estimate"]
+    got, want = series.table(), rmse_table(meas, est, truth, names=series.names)
+    assert repr(got) == repr(want)
+    assert math.isfinite(got["egt"]["raw"]) and math.isfinite(got["oil_pressure"]["ekf"])

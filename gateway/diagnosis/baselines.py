@@ -261,17 +261,23 @@ class NisChi2Baseline:
         self.f = _HealthyModelFilter.shared(config, self.name)
         self.nis_buf: deque = deque(maxlen=self.window)
         self.dof_buf: deque = deque(maxlen=self.window)
+        self._dof_sum = 0                 # sum(dof_buf), kept as it goes (integers: exact)
 
     def step(self, m: MeasurementVector) -> BaselineStep:
         ekf = self.f.step(m)
         if not self.f.testing:
             self.nis_buf.clear()
             self.dof_buf.clear()
+            self._dof_sum = 0
             return BaselineStep(m.t, 0.0, "healthy")
         self.nis_buf.append(ekf.nis)
-        self.dof_buf.append(ekf.dof)
+        dof = self.dof_buf
+        if len(dof) == self.window:
+            self._dof_sum -= dof[0]      # the one the append drops
+        dof.append(ekf.dof)
+        self._dof_sum += ekf.dof
         s = sum(self.nis_buf)      # summed afresh, oldest first (a running sum would drift in the last bits)
-        k = sum(self.dof_buf)
+        k = self._dof_sum
         if k == 0:
             return BaselineStep(m.t, 0.0, "healthy")
         # Wilson-Hilferty: (X/k)^(1/3) ~ N(1 - 2/(9k), 2/(9k))
