@@ -135,6 +135,35 @@ def test_literal_eq10_saturates_where_the_hmm_form_does_not(cfg):
     assert k_eye > 2 * k_hmm
 
 
+def test_literal_eq10_once_saturated_gives_what_multiplying_out_gives(cfg):
+    """The literal baseline stops computing once saturated (one probability 1, the rest exactly 0);
+    every step must still be what eq. 10 multiplied out gives, through a fault onset and through
+    log-likelihoods that are large, underflow or are NaN."""
+    import math
+    rng = np.random.default_rng(8)
+    lik = build_classifier(cfg).lik
+    seq = [lik.loglik_list(_signature(None, rng=rng)) for _ in range(600)]
+    seq += [lik.loglik_list(_signature("egt_overtemp", rng=rng)) for _ in range(300)]
+    seq += [[700.0] * 8, [-800.0] * 8, [math.nan] * 8, [0.0, 700.0, 0, 0, 0, 0, 0, 0]]
+    seq += [lik.loglik_list(_signature("high_vibration", rng=rng)) for _ in range(50)]
+    literal = LiteralBayesBaseline(cfg)
+    post = literal.posterior
+    saturated_at = None
+    for k, ll in enumerate(seq):
+        p = [math.exp(a) * b for a, b in zip(ll, post)]
+        total = sum(p)
+        if total > 0 and math.isfinite(total):
+            post = [v / total for v in p]
+        step = type("Step", (), {"signature_loglik": ll})()
+        got = literal.step_with(type("M", (), {"t": 0.02 * k})(), step)
+        assert got.posterior == post and got.score == 1.0 - post[0], k
+        want = "healthy" if got.score < literal.beta else HYPOTHESES[1 + post[1:].index(max(post[1:]))]
+        assert got.decision == want
+        if saturated_at is None and literal._saturated is not None:
+            saturated_at = k
+    assert saturated_at is not None and saturated_at < 600      # the shortcut was taken
+
+
 def test_fault_outside_catalogue_ends_as_unknown(cfg):
     rng = np.random.default_rng(4)
     clf = build_classifier(cfg)

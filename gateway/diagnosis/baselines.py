@@ -118,10 +118,18 @@ class LiteralBayesBaseline:
         self.diag = Diagnoser(config)                 # EKF + signatures shared in design, not in state
         self.beta = float(config["classifier"]["beta"])
         self.posterior = self.diag.classifier.prior.tolist()
+        # Saturated: one probability is 1 and the rest exactly 0. Then every later update gives the
+        # same list again (0 times a likelihood stays 0, x / x is exactly 1, and a likelihood that
+        # under- or overflows leaves the posterior as it was), so it is not computed any more: the
+        # literal rule saturates within seconds of a start, and stays so for the rest of the cycle
+        self._saturated: tuple | None = None          # (score, decision) once saturated
 
     def step_with(self, m: MeasurementVector, d) -> BaselineStep:
         """From the method's own step of the same configuration: its signature's log-likelihoods
         (the same mixture's numbers) when the step carries them, else the signature itself."""
+        if self._saturated is not None:
+            score, decision = self._saturated
+            return BaselineStep(m.t, score, decision, self.posterior)
         ll = getattr(d, "signature_loglik", None)
         post = self.update(d.signature) if ll is None else self.update_loglik(ll)
         score = 1.0 - post[0]
@@ -130,6 +138,8 @@ class LiteralBayesBaseline:
             decision = HYPOTHESES[1 + faults.index(max(faults))]   # the first maximum, as argmax
         else:
             decision = "healthy"
+        if post.count(0.0) == len(post) - 1:
+            self._saturated = (score, decision)
         return BaselineStep(m.t, score, decision, post)     # never written in place: no copy
 
     def update(self, s: np.ndarray) -> list:
