@@ -25,7 +25,7 @@ class MeasurementVector:
     if something asks for them; most are never asked).
     """
 
-    __slots__ = ("t", "aux", "_y", "_valid", "_u", "_u_valid", "_lists")
+    __slots__ = ("t", "aux", "_y", "_valid", "_u", "_u_valid", "_lists", "_u_all_held")
 
     def __init__(self, t: float, y: np.ndarray, valid: np.ndarray, u: np.ndarray, u_valid: np.ndarray,
                  aux: dict | None = None, _lists: tuple | None = None):
@@ -34,13 +34,14 @@ class MeasurementVector:
         # (y, valid, u, u_valid) as lists, kept by whoever built them or made on the first call of
         # lists(): the per-step consumers work on Python floats, not numpy scalars
         self._lists = _lists
+        self._u_all_held: bool | None = None     # every input valid and finite (hold_inputs: known once)
 
     @classmethod
     def of_lists(cls, t: float, y: list, valid: list, u: list, u_valid: list, aux: dict) -> "MeasurementVector":
         """A vector from its lists (floats, NaN where not valid; Python bools); arrays on demand."""
         m = cls.__new__(cls)
         m.t, m.aux, m._lists = t, aux, (y, valid, u, u_valid)
-        m._y = m._valid = m._u = m._u_valid = None
+        m._y = m._valid = m._u = m._u_valid = m._u_all_held = None
         return m
 
     def _array(self, slot: str, i: int, dtype) -> np.ndarray:
@@ -70,6 +71,13 @@ class MeasurementVector:
     def hold_inputs(self, held: list) -> None:
         """held[i] = u[i] where u[i] is valid and finite: the last valid value of each input is held."""
         _, _, u, u_valid = self.lists()
+        all_held = self._u_all_held
+        if all_held is None:     # once per vector (three stages hold its inputs): all valid and finite?
+            total = sum(u)       # NaN or infinite when some value is (or when finite ones overflow:
+            all_held = self._u_all_held = total - total == 0.0 and False not in u_valid   # then the loop)
+        if all_held:             # the usual vector: every input taken
+            held[:len(u)] = u
+            return
         i = 0
         for v in u:
             if v - v == 0.0 and u_valid[i]:           # finite (inf - inf and NaN - NaN are NaN) and valid

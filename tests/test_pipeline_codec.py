@@ -121,6 +121,27 @@ def test_assembler_steps_on_frame_time_and_marks_stale_channels():
     assert last.lists()[1][2] is False and math.isnan(last.lists()[0][2])
 
 
+def test_hold_inputs_takes_each_valid_finite_input_and_keeps_the_last_of_the_others():
+    from gateway.records import MeasurementVector
+    y, valid = [1.0] * 5, [True] * 5
+    full = MeasurementVector.of_lists(0.0, y, valid, [float(i) for i in range(8)], [True] * 8, {})
+    gaps = MeasurementVector.of_lists(0.02, y, valid, [10.0, math.nan, 12.0, math.inf, 14.0, -math.inf, 16.0, 17.0],
+                                      [True, True, True, True, True, True, False, True], {})
+    big = MeasurementVector.of_lists(0.04, y, valid, [1e308] * 8, [True] * 8, {})   # the sum overflows
+    for _ in range(2):                        # several stages hold the same vector's inputs, each its own list
+        held = [-1.0] * 9
+        full.hold_inputs(held)
+        assert held == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, -1.0]      # a 9th entry is the holder's own
+        gaps.hold_inputs(held)
+        assert held == [10.0, 1.0, 12.0, 3.0, 14.0, 5.0, 6.0, 17.0, -1.0]  # NaN, inf, invalid: the last kept
+        big.hold_inputs(held)
+        assert held == [1e308] * 8 + [-1.0]
+    arrays = MeasurementVector(0.06, np.ones(5), np.ones(5, bool), np.arange(8.0), np.array([True] * 7 + [False]))
+    held = [-1.0] * 8
+    arrays.hold_inputs(held)
+    assert held == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0]
+
+
 def test_a_vector_built_from_arrays_gives_the_same_lists():
     from gateway.records import MeasurementVector
     y = np.array([50500.0, np.nan, 420.0, 118.0, 3.0])
