@@ -88,11 +88,13 @@ class Table1Series:
         self.names = tuple(names)
         self.every_n = int(estimator_every_n)
         self._mi = [MEASURED_NAMES.index(n) for n in self.names]
-        self._xi: list[int] | None = None
         self._state_names = None
         self._steps = 0
         self.meas = [([], []) for _ in self.names]
         self.est = [([], []) for _ in self.names]
+        # per name, (index, the append of its times, of its values): bound once, not looked up per step
+        self._meas_appends = [(i, ts.append, vs.append) for i, (ts, vs) in zip(self._mi, self.meas)]
+        self._est_appends: list = []
         self._truth_rows: list[tuple] = []          # (t, value per name) of each truth record
         self._truth_of = operator.itemgetter("t", *self.names)
         self._truth_partial = False                 # some record lacks a value (None or missing)
@@ -100,23 +102,25 @@ class Table1Series:
     def add_step(self, m, step) -> None:
         t = m.t
         y, ok, _, _ = m.lists()
-        for (ts, vs), i in zip(self.meas, self._mi):
+        for i, add_t, add_v in self._meas_appends:
             if ok[i]:
-                ts.append(t)
-                vs.append(y[i])
+                add_t(t)
+                add_v(y[i])
         self._steps += 1
         if self._steps % self.every_n:
             return
         if step.state_names is not self._state_names:
             self._state_names = step.state_names
-            self._xi = [list(step.state_names).index(n) for n in self.names]
-        x = np.asarray(step.state, float).tolist()
+            xi = [list(step.state_names).index(n) for n in self.names]
+            self._est_appends = [(i, ts.append, vs.append) for i, (ts, vs) in zip(xi, self.est)]
+        x = step.state
+        x = x.tolist() if type(x) is np.ndarray else np.asarray(x, float).tolist()
         t = step.t
-        for (ts, vs), i in zip(self.est, self._xi):
+        for i, add_t, add_v in self._est_appends:
             v = x[i]
-            if v == v and v not in (math.inf, -math.inf):
-                ts.append(t)
-                vs.append(v)
+            if v - v == 0.0:                               # finite (NaN - NaN and inf - inf are NaN)
+                add_t(t)
+                add_v(v)
 
     def add_truth(self, rec: dict) -> None:
         """One truth record (a row of its time and values: a third of the appends of a list per name)."""
