@@ -15,6 +15,7 @@ DBC's [minimum, maximum]. Checks that need history (rolling counters) are in
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cantools
@@ -112,8 +113,14 @@ class _MessagePlan:
             else:
                 lines.append(f"{ind}values[{key}] = v")
         namespace: dict = {}
-        exec(compile("\n".join(lines), f"<decode {self.name}>", "exec"), {}, namespace)  # noqa: S102
+        exec(_code("\n".join(lines), self.name), {}, namespace)  # noqa: S102
         return namespace["unpack"]
+
+
+@functools.lru_cache(maxsize=256)
+def _code(src: str, name: str):
+    """The compiled unpacker source (compiled once per process: every pipeline of a DBC builds the same)."""
+    return compile(src, f"<decode {name}>", "exec")
 
 
 class FastDecoder:
