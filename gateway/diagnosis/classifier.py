@@ -156,6 +156,7 @@ class RecursiveClassifier:
 
     def reset(self) -> None:
         self.posterior = self.prior.copy()
+        self.posterior_list = self.posterior.tolist()     # the same values as a list (do not modify)
         self._ll = [0.0] * len(self.prior)
 
     def step(self, s: np.ndarray, extra_loglik: np.ndarray | None = None) -> np.ndarray:
@@ -182,9 +183,9 @@ class RecursiveClassifier:
         # max(pred, floor) keeps every hypothesis reachable; far below any decision level
         p = [exp(k * (a - m)) * (b if b > fl else fl) for a, b in zip(ll, pred)]
         tot = sum(p)
-        post = np.array(p)
-        post /= tot
-        self.posterior = post
+        post_l = [v / tot for v in p]                # (IEEE division: what numpy's post /= tot gives)
+        post = np.array(post_l)
+        self.posterior, self.posterior_list = post, post_l
         return post
 
     @property

@@ -258,7 +258,7 @@ class Diagnoser:
         ekf.step(t, yl, use_l, ul, q)
         x = ekf.x
         clf = self.classifier
-        post_prev_healthy = float(clf.posterior[0])
+        post_prev_healthy = clf.posterior_list[0]
         sig = self.signature.step(t, dt if dt > 0.0 else 0.0, x, ul, post_prev_healthy)
         sig_ll = clf.lik.loglik_list(sig)                # log p(s_k | F_i): the signature's evidence
         ll = sig_ll
@@ -271,9 +271,9 @@ class Diagnoser:
             ll = list(ll)
             ll[self._sensor_idx] += self.stuck_log_lr
         post = clf.step_loglik(ll)
-        post_l = post.tolist()
-        if self.rule == "threshold":
-            k = clf.decide_threshold(self.beta)
+        post_l = clf.posterior_list
+        if self.rule == "threshold":       # clf.decide_threshold on the list: the first largest fault
+            k = post_l.index(max(post_l[1:]), 1) if 1.0 - post_l[0] >= self.beta else 0
         elif self.rule == "map":
             k = clf.decide_map()
         else:
