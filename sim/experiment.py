@@ -99,20 +99,13 @@ def _method_score(step) -> tuple[float, str]:
     return 1.0 - p[0], HYPOTHESES[p.index(max(p[1:]), 1)]    # the first of the largest fault probabilities
 
 
-def _baseline_score(out) -> tuple[float, str | None, bool]:
-    """(score for the ROC, fault named, whether the baseline's own decision fired)."""
-    named = getattr(out, "decision", None)
-    fired = named not in (None, "healthy", "none")
-    return float(out.score), (named if fired else None), fired
-
-
-def baseline_stepper(bl):
-    """(m, diagnosis step) -> the baseline's step: a baseline that can reuse the method's own step
-    (literal Bayes: the step's signature log-likelihoods, before the Diagnoser weighs or adds to
-    them), the rest filter the measurement themselves."""
+def _stepper(bl) -> tuple:
+    """(the baseline's step, whether it takes (m, diagnosis step) or m alone): a baseline that can
+    reuse the method's own step (literal Bayes: the step's signature log-likelihoods, before the
+    Diagnoser weighs or adds to them) takes both, the rest filter the measurement themselves."""
     if hasattr(bl, "step_with"):
-        return bl.step_with
-    return lambda m, step: bl.step(m)
+        return bl.step_with, True
+    return bl.step, False
 
 
 def make_baselines(cfg) -> dict:
@@ -155,16 +148,20 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
     for name in baselines:
         trackers[name] = ScoreTracker(None, onset)
 
-    stepping = [(trackers[name].update, baseline_stepper(bl)) for name, bl in baselines.items()]
+    # (tracker update, the baseline's step, whether that step takes the method's step too)
+    stepping = [(trackers[name].update, *_stepper(bl)) for name, bl in baselines.items()]
     method_update = trackers["method"].update
 
     def observe(m, step):
         add_step(m, step)
         s, named = _method_score(step)
-        method_update(m.t, s, named)
-        for update, baseline_step in stepping:
-            s, named, fired = _baseline_score(baseline_step(m, step))
-            update(m.t, s, named, fired)
+        t = m.t
+        method_update(t, s, named)
+        for update, baseline_step, with_step in stepping:
+            out = baseline_step(m, step) if with_step else baseline_step(m)
+            named = out.decision              # the fault it names when its own decision fired
+            fired = named != "healthy" and named != "none" and named is not None
+            update(t, float(out.score), named if fired else None, fired)
 
     pipe.observers.append(observe)
     truth = []
