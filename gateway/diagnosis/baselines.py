@@ -205,7 +205,11 @@ class _HealthyModelFilter:
         u = self.u
         m.hold_inputs(u)
         y, valid_in, _, _ = m.lists()
-        valid = [ok and v - v == 0.0 for ok, v in zip(valid_in, y)]     # valid and finite
+        total = sum(y)
+        if total - total == 0.0 and False not in valid_in:   # the usual vector: every channel valid, finite
+            valid = valid_in
+        else:
+            valid = [ok and v - v == 0.0 for ok, v in zip(valid_in, y)]     # valid and finite
         if not self._all_init:
             init, x = self.init, self.ekf.x
             for i in range(5):
