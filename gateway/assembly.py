@@ -44,6 +44,7 @@ class Assembler:
         for msg, slots in self.slots.items():
             for _, kind, idx in slots:
                 self.limits[kind][idx] = float(self.stale_s[msg])
+        self._min_limit_y, self._min_limit_u = min(self.limits[0]), min(self.limits[1])
         # message -> [(signal, values list, times list, index)]: the lists themselves, no lookup per frame
         self._targets = {msg: [(sig, self.values[kind], self.times[kind], idx) for sig, kind, idx in slots]
                          for msg, slots in self.slots.items()}
@@ -90,25 +91,31 @@ class Assembler:
         return None
 
     def vector(self, t: float) -> MeasurementVector:
-        # Loops, not comprehensions: for 1 to 8 channels a comprehension's own function call (3.11)
-        # costs more than the appends. A value is used while younger than its limit, else NaN; it is
-        # valid when used and not NaN (the arrays' y == y). No arrays: the vector makes them if asked.
+        # A value is used while younger than its limit, else NaN; it is valid when used and not NaN
+        # (the arrays' y == y). No arrays: the vector makes them if asked.
         (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
-        yl, vl, ul, uvl, aux = [], [], [], [], {}
-        for v, tm, lim in zip(vy, ty, ly):
-            if t - tm <= lim:
-                yl.append(v)
-                vl.append(v == v)
-            else:
-                yl.append(_NAN)
-                vl.append(False)
-        for v, tm, lim in zip(vu, tu, lu):
-            if t - tm <= lim:
-                ul.append(v)
-                uvl.append(v == v)
-            else:
-                ul.append(_NAN)
-                uvl.append(False)
+        yl, vl = self._channels(t, vy, ty, ly, self._min_limit_y)
+        ul, uvl = self._channels(t, vu, tu, lu, self._min_limit_u)
+        aux = {}
         for name, v, tm, lim in zip(AUX_NAMES, va, ta, la):
             aux[name] = v if t - tm <= lim and v == v else None
         return MeasurementVector.of_lists(t, yl, vl, ul, uvl, aux)
+
+    @staticmethod
+    def _channels(t: float, values: list, times: list, limits: list, min_limit: float) -> tuple[list, list]:
+        """(values used at t, NaN where stale; valid flags). The usual step, every value fresh and
+        finite, is told by the oldest time against the smallest limit (t - tm <= t - min(times):
+        subtraction is monotonic) and a finite sum; else a loop (not a comprehension: for 5 to 8
+        channels a comprehension's own call, in 3.11, costs more than the appends)."""
+        total = sum(values)
+        if t - min(times) <= min_limit and total - total == 0.0:
+            return list(values), [True] * len(values)
+        out, ok = [], []
+        for v, tm, lim in zip(values, times, limits):
+            if t - tm <= lim:
+                out.append(v)
+                ok.append(v == v)
+            else:
+                out.append(_NAN)
+                ok.append(False)
+        return out, ok

@@ -142,6 +142,52 @@ def test_hold_inputs_takes_each_valid_finite_input_and_keeps_the_last_of_the_oth
     assert held == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0]
 
 
+def test_assembler_vector_uses_each_channel_while_younger_than_its_own_limit():
+    """Frames of the four ECU messages at random rates, with gaps and invalidated values: every
+    vector holds each channel's last value while it is younger than its message's limit (NaN and
+    invalid after), whichever message is oldest."""
+    from gateway.contract import INPUTS, MEASURED
+    rng = np.random.default_rng(12)
+    a = Assembler(DB, step_s=0.02, stale_factor=2.5)
+    names = ("APU_EngineData1", "APU_EngineData2", "APU_Control", "APU_Ambient")
+    full = {"APU_EngineData1": {"RotorSpeed": 40000, "EGT": 600, "FuelFlow": 90},
+            "APU_EngineData2": {"OilPressure": 300, "OilTemp": 60, "Vibration": 2},
+            "APU_Control": {"Mode": 4, "StarterOn": 0, "SpeedSetpoint": 50500, "FuelCommand": 55,
+                            "GeneratorLoad": 40, "BleedDemand": 20},
+            "APU_Ambient": {"InletTemp": 288, "AmbientPressure": 101}}
+    seen: dict = {}                 # signal -> (time, value) of its last frame
+    t, checked, fresh_all, some_stale = 0.0, 0, 0, 0
+    for _ in range(4000):
+        t += float(rng.uniform(0.0005, 0.012))
+        name = names[int(rng.choice(4, p=[0.45, 0.3, 0.15, 0.1]))]
+        f = _decoded(name, full[name], t)
+        for sig, v in f.values.items():
+            seen[sig] = (t, v)
+        vec = a.add(f)
+        if rng.random() < 0.03:                       # a later check failed: NaN until its next frame
+            a.invalidate(name)
+            for sig in f.values:
+                seen[sig] = (seen[sig][0], None)
+            assert vec is None or name != "APU_EngineData1" or math.isnan(a.vector(t).lists()[0][0])
+            continue
+        if vec is None:
+            continue
+        y, valid, u, u_valid = vec.lists()
+        stale = False
+        for table, got, ok in ((MEASURED, y, valid), (INPUTS, u, u_valid)):
+            for (_, msg, sig, _), g, k in zip(table, got, ok):
+                tm, v = seen.get(sig, (-math.inf, None))
+                fresh = t - tm <= a.stale_s[msg]
+                stale |= not fresh
+                want = v if fresh and v is not None else None
+                assert (g if k else None) == (None if want is None else pytest.approx(want)), (t, sig)
+                assert k == (want is not None) and (k or math.isnan(g))
+        checked += 1
+        fresh_all += not stale
+        some_stale += stale
+    assert checked > 1000 and fresh_all > 100 and some_stale > 100
+
+
 def test_a_vector_built_from_arrays_gives_the_same_lists():
     from gateway.records import MeasurementVector
     y = np.array([50500.0, np.nan, 420.0, 118.0, 3.0])
