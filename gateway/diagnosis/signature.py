@@ -176,8 +176,8 @@ class SignatureTracker:
         # accumulated (sum phi phi^T, sum phi theta^T) over steady, healthy samples outside the holds
         self.op_predict_max = float(op_predict_max)
         self.op_learn_p_healthy = float(op_learn_p_healthy)
-        self._A = np.zeros((3, 3))
-        self._Bm = np.zeros((3, len(SIGNATURE_NAMES)))
+        self._A = [[0.0] * 3 for _ in range(3)]                        # sum of phi phi^T (lists: see step)
+        self._Bm = [[0.0] * len(SIGNATURE_NAMES) for _ in range(3)]     # sum of phi theta^T
         self._n = 0
         self._k = 0
         self._pre: tuple | None = None       # (phi, reference list) just before the last step
@@ -288,9 +288,14 @@ class SignatureTracker:
                 and t - self._t0 >= self.warmup_s and t >= self._settle_until:
             self._k += 1
             if self._k % 5 == 0:                           # every 5th sample: they are correlated anyway
-                phi = np.array([1.0, load / 100.0, bleed / 100.0])
-                self._A += np.outer(phi, phi)
-                self._Bm += np.outer(phi, theta)
+                # A += phi phi^T, Bm += phi theta^T, element by element (the same products and sums
+                # as numpy's outer and +=, without four numpy calls for 30 numbers)
+                phi = (1.0, load / 100.0, bleed / 100.0)
+                for a_row, b_row, pi in zip(self._A, self._Bm, phi):
+                    for j, pj in enumerate(phi):
+                        a_row[j] += pi * pj
+                    for j, th in enumerate(theta):
+                        b_row[j] += pi * th
                 self._n += 1
         self.in_hold = steady and self.transient
         ref[I_ACCEL] = 0.0
@@ -333,12 +338,13 @@ class SignatureTracker:
         ref_pre = np.array(ref_pre)
         phi = np.array([1.0, load / 100.0, bleed / 100.0])
         n = self._n
-        mean = self._A[0] / n
-        cov = self._A[1:, 1:] / n - np.outer(mean[1:], mean[1:])
+        A, Bm = np.array(self._A), np.array(self._Bm)
+        mean = A[0] / n
+        cov = A[1:, 1:] / n - np.outer(mean[1:], mean[1:])
         d = phi[1:] - phi_pre[1:]
         try:
             v = float(d @ np.linalg.solve(cov + 1e-6 * np.eye(2), d))
-            C = np.linalg.solve(self._A + 1e-6 * np.eye(3), self._Bm)      # (3, n_theta)
+            C = np.linalg.solve(A + 1e-6 * np.eye(3), Bm)      # (3, n_theta)
         except np.linalg.LinAlgError:
             return
         if v <= self.op_predict_max:
