@@ -213,3 +213,32 @@ def test_a_stepped_filter_copies_and_pickles_and_carries_on_identically():
         np.testing.assert_array_equal(f.x, ekf.x)
         np.testing.assert_array_equal(f.P, ekf.P)
         assert f.F is not ekf.F and not np.shares_memory(f.F, ekf.F)
+
+
+def test_per_dt_caches_give_what_computing_afresh_gives():
+    """Q_J(dt) and the lags' decays are kept per dt (bounded: jittered times make every dt new) and
+    Q_J per q array: a filter stepped with them equals, bit for bit, one whose caches are emptied
+    before every step, through recurring and jittered dt and switches of q."""
+    from gateway.estimation.model import DT_CACHE_SIZE
+    rng = np.random.default_rng(21)
+    cached, fresh = build_ekf(load_config()), build_ekf(load_config())
+    q_run, q_start = cached.q_density.copy(), cached.q_density * 4.0
+    u = _profile(12.0)
+    for f in (cached, fresh):
+        f.x = f.model.steady_state(u)
+        f.t = 0.0
+    t, sizes = 0.0, []
+    dts = [0.02 + 1e-15 * i for i in range(-3, 4)]       # recurring dt, as frame times give
+    for k in range(600):
+        t += dts[k % 7] if k < 300 else 0.02 + float(rng.uniform(-0.003, 0.003))   # then jittered
+        q = q_run if (k // 50) % 2 == 0 else q_start
+        y = cached.model.h(cached.x) + rng.normal(0.0, [300.0, 5.0, 5.0, 0.5, 0.1])
+        fresh._Qj_of_dt.clear()
+        fresh.model._decays.clear()
+        for f in (cached, fresh):
+            f.step(t, y, np.ones(5, bool), u, q)
+        sizes.append((len(cached._Qj_of_dt), len(cached.model._decays)))
+        np.testing.assert_array_equal(cached.x, fresh.x)
+        np.testing.assert_array_equal(cached.P, fresh.P)
+    assert max(s for s, _ in sizes[:300]) < 50            # 300 steps, a few dozen dt: the caches were hit
+    assert max(max(s) for s in sizes) == DT_CACHE_SIZE        # jitter filled them up to the bound, no further

@@ -107,7 +107,7 @@ from collections import deque
 
 import numpy as np
 
-from gateway.estimation.model import DT_CACHE_SIZE, HEALTH, HEALTH_NAMES, IW, U_BLEED, U_CMD, U_LOAD, U_MODE, U_SP
+from gateway.estimation.model import HEALTH, HEALTH_NAMES, IW, U_BLEED, U_CMD, U_LOAD, U_MODE, U_SP, remember
 
 # the health parameters, then the delivered fuel flow (the EKF's fuel_flow state) against its reference
 SIGNATURE_NAMES: tuple[str, ...] = HEALTH_NAMES + ("fuel_excess",)
@@ -261,12 +261,9 @@ class SignatureTracker:
                 self._predicted_shift(load, bleed)       # the reference the operating point implies
                 ref = self._ref
             if self.transient and not self._hold_speed:
-                gain = self._hold_gains.get(dt)          # frame times give a handful of distinct dt
+                gain = self._hold_gains.get(dt)          # per dt (model.remember)
                 if gain is None:
-                    gain = (1.0 - np.exp(-dt / self.tau_ref_hold_s)).tolist()   # numpy's exp, as before
-                    if len(self._hold_gains) >= DT_CACHE_SIZE:
-                        self._hold_gains.clear()
-                    self._hold_gains[dt] = gain
+                    gain = remember(self._hold_gains, dt, (1.0 - np.exp(-dt / self.tau_ref_hold_s)).tolist())
                 ref = _follow(theta, ref, gain)
             else:
                 tau = self.tau_ref_transient_s if self.transient else self.tau_ref_s

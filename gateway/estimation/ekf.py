@@ -48,7 +48,7 @@ import math
 import numpy as np
 from scipy.linalg.lapack import dposv
 
-from gateway.estimation.model import DT_CACHE_SIZE, N_MEAS, N_STATE, ApuModel
+from gateway.estimation.model import N_MEAS, N_STATE, ApuModel, remember
 
 _ALL_VALID = [True] * N_MEAS
 _ALL_CHANNELS = list(range(N_MEAS))
@@ -166,8 +166,7 @@ class Ekf:
         self._xl_pred = self.model.f_and_jacobian(G, self.x.tolist(), u, dt)   # x_pred, and G = [F; H F]
         q = self.q_density if q_density is None else q_density
         # Q_J cached per q array (by identity: replace q_density rather than editing it in place) and
-        # per dt: frame times differ by a handful of distinct floats (16 in a 150-s cycle at 50 Hz),
-        # so the same dt comes back nearly every step, though rarely twice in a row
+        # per dt (model.remember: 16 distinct dt in a 150-s cycle at 50 Hz)
         if q is not self._q_last:
             Hq = self.H * q                            # H diag(q)
             self._Qj_unit = np.block([[np.diag(q), Hq.T], [Hq, np.dot(Hq, self.H.T)]])
@@ -177,9 +176,7 @@ class Ekf:
         if Qj is None:
             Qj = self._Qj_unit * dt
             Qj += self._Rj
-            if len(self._Qj_of_dt) >= DT_CACHE_SIZE:   # jittered times: every dt new, the cache bounded
-                self._Qj_of_dt.clear()
-            self._Qj_of_dt[dt] = Qj
+            remember(self._Qj_of_dt, dt, Qj)
         J = np.dot(np.dot(G, self.P, self._GP), self._GT, self.J)    # into buffers: ~0.8 us less a product
         J += Qj
 

@@ -91,8 +91,20 @@ MEAS_ROW = (IN, IT, IP, IW, IV)
 START_MODES = (1.0, 2.0)         # START, ACCEL (gateway.contract.MODES)
 UNFUELLED_MODES = (0.0, 6.0)     # OFF, SHUTDOWN: no fuel, the spool runs down
 P_STD = 101.325  # kPa, ISA sea level
-DT_CACHE_SIZE = 64  # entries of a per-dt cache before it is emptied (timestamps with jitter: every dt new)
 T_STD = 288.15   # K, ISA sea level
+DT_CACHE_SIZE = 64  # entries of a per-dt cache before it is emptied (timestamps with jitter: every dt new)
+
+
+def remember(cache: dict, key, value):
+    """cache[key] = value, returned; a cache already holding DT_CACHE_SIZE entries is emptied first.
+
+    The per-dt caches (the lags' decays here, the EKF's Q_J, the signature's hold gains): frame times
+    differ by a handful of distinct floats, so a dt comes back nearly every step though rarely twice
+    in a row; with jittered times every dt is new, and the bound keeps the cache small."""
+    if len(cache) >= DT_CACHE_SIZE:
+        cache.clear()
+    cache[key] = value
+    return value
 
 
 @dataclass
@@ -296,11 +308,9 @@ class ApuModel:
         pr = ul[U_PAMB] / P_STD * T_STD / t_in        # q = W / (Nr pr) with this pr
         decay = self._decays.get(dt)                  # the lags' decays depend on dt alone: once per dt
         if decay is None:
-            decay = (math.exp(-dt / p.tau_n), math.exp(-dt / p.tau_t), math.exp(-dt / p.tau_p),
-                     math.exp(-dt / p.tau_w), math.exp(-dt / p.tau_v), math.exp(-p.spool_d * dt))
-            if len(self._decays) >= DT_CACHE_SIZE:
-                self._decays.clear()
-            self._decays[dt] = decay
+            decay = remember(self._decays, dt, (
+                math.exp(-dt / p.tau_n), math.exp(-dt / p.tau_t), math.exp(-dt / p.tau_p),
+                math.exp(-dt / p.tau_w), math.exp(-dt / p.tau_v), math.exp(-p.spool_d * dt)))
         en, et, ep, ew, ev, ek = decay
         gn, gt, gp, gw, gv = 1.0 - en, 1.0 - et, 1.0 - ep, 1.0 - ew, 1.0 - ev
         # speed target: the start curve while starting, else the set point (speed_target, inlined)
