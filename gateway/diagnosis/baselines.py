@@ -84,9 +84,10 @@ class ThresholdBaseline:
             self._nominal = self.model.steady_state_fast(ul)
             self._nominal_key = key
         best, i = 0.0, 0
-        for j, (y, ok, nom, sig) in enumerate(zip(y_in, ok_in, self._nominal, self._sigma)):
-            if ok:
-                z = abs(y - nom) / sig
+        nominal, sigma = self._nominal, self._sigma
+        for j in range(len(y_in)):           # (indexing: cheaper than unpacking a zip of four lists)
+            if ok_in[j]:
+                z = abs(y_in[j] - nominal[j]) / sigma[j]
                 if z > best:                                   # NaN compares False: skipped
                     best, i = z, j
         item = (best, i)
