@@ -58,7 +58,8 @@ class MeasurementVector:
 
     def __repr__(self) -> str:
         y, valid, u, u_valid = self.lists()
-        return f"MeasurementVector(t={self.t!r}, y={y!r}, valid={valid!r}, u={u!r}, u_valid={u_valid!r}, aux={self.aux!r})"
+        return (f"MeasurementVector(t={self.t!r}, y={y!r}, valid={valid!r}, u={u!r}, u_valid={u_valid!r}, "
+                f"aux={self.aux!r})")
 
     def lists(self) -> tuple[list, list, list, list]:
         """(y, valid, u, u_valid) as lists of floats and bools (the same values as the arrays)."""
