@@ -411,11 +411,11 @@ class Pipeline:
             text("/apu/estimate", t, rt.estimate(t, step.state.tolist(), step.std.tolist()))
         if want_innov:
             nis = step.nis
+            _, innovation, normalized, gated, _ = step.lists()    # the values, without making the arrays
             text("/apu/innovation", t, rt.innovation(
-                t, step.innovation.tolist(), step.normalized.tolist(), None if nis is None else float(nis),
-                int(step.dof), step.gated.tolist()))
+                t, innovation, normalized, None if nis is None else float(nis), int(step.dof), gated))
         if want_post:
-            text("/apu/posterior", t, rt.posterior(t, step.posterior.tolist(), step.map_hypothesis,
+            text("/apu/posterior", t, rt.posterior(t, step.posterior_list, step.map_hypothesis,
                                                    float(step.map_probability)))
 
     def _log_estimate_dict(self, step, t, names) -> None:

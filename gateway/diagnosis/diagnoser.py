@@ -74,6 +74,11 @@ class DiagnosisStep:
         self.alarms, self.health_state, self.events = alarms, health_state, events
         self.signature, self.signature_loglik = signature, signature_loglik
 
+    def lists(self) -> tuple:
+        """(y_pred, innovation, normalized, gated, stuck) as the lists the filter and the data-quality
+        check made (the arrays' values; do not modify: the arrays are made from them on access)."""
+        return self._lists
+
     std = _MadeOnAccess(lambda s: std_of(s._P))
     y_pred = _MadeOnAccess(lambda s: np.array(s._lists[0]))
     innovation = _MadeOnAccess(lambda s: np.array(s._lists[1]))
