@@ -250,7 +250,7 @@ class CusumBaseline:
         k = self.k
         gp, gm = self.gp, self.gm
         best, i = -math.inf, 0
-        for j, z in enumerate(ekf.normalized_list):
+        for j, z in enumerate(ekf.step_lists[2]):          # the normalised innovations
             if z != z:
                 z = 0.0                                   # a channel left out of the update
             z = -10.0 if z < -10.0 else (10.0 if z > 10.0 else z)

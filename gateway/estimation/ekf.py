@@ -290,11 +290,6 @@ class Ekf:
         (new lists every update: a caller may hold them; do not modify)."""
         return self._y_pred, self._innov, self._norm, self._gated
 
-    @property
-    def normalized_list(self) -> list:
-        """The last update's normalised innovations as the list the filter keeps (do not modify)."""
-        return self._norm
-
     # by-products of the last update as arrays (built on demand: the hot path keeps lists)
     @property
     def y_pred(self) -> np.ndarray:
