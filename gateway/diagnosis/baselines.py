@@ -66,9 +66,8 @@ class ThresholdBaseline:
         self._window: deque = deque()
         self._k = 0
         self.model = ApuModel(ModelParams.from_config(config["model"]))
-        self.sigma = np.asarray(config["ekf"]["r_sigma"], float)
         self._ul = [float(v) for v in config["ekf"]["u_default"]]     # the inputs, last valid held
-        self._sigma = self.sigma.tolist()
+        self._sigma = [float(v) for v in config["ekf"]["r_sigma"]]     # each channel's noise sigma
         self._nominal_key = None
         self._nominal: list = []
 
