@@ -156,8 +156,18 @@ class RecursiveClassifier:
 
     def reset(self) -> None:
         self.posterior = self.prior.copy()
-        self.posterior_list = self.posterior.tolist()     # the same values as a list (do not modify)
         self._ll = [0.0] * len(self.prior)
+
+    @property
+    def posterior(self) -> np.ndarray:
+        """pi_k as an array; `posterior_list` holds the same values as a list (do not modify either).
+        Assigning it sets both."""
+        return self._posterior
+
+    @posterior.setter
+    def posterior(self, value) -> None:
+        self._posterior = np.asarray(value, float)
+        self.posterior_list = self._posterior.tolist()
 
     def step(self, s: np.ndarray, extra_loglik: np.ndarray | None = None) -> np.ndarray:
         """One forward step with signature s (and optional extra log-likelihood terms)."""
@@ -177,7 +187,7 @@ class RecursiveClassifier:
     def _forward(self, ll: list) -> np.ndarray:
         """step_loglik on a list (8 hypotheses: plain Python but the one product M^T pi)."""
         self._ll = ll
-        pred = np.dot(self.MT, self.posterior).tolist()
+        pred = np.dot(self.MT, self._posterior).tolist()
         m = max(ll)
         k, fl, exp = self.kappa, self.floor, math.exp
         # max(pred, floor) keeps every hypothesis reachable; far below any decision level
@@ -185,7 +195,7 @@ class RecursiveClassifier:
         tot = sum(p)
         post_l = [v / tot for v in p]                # (IEEE division: what numpy's post /= tot gives)
         post = np.array(post_l)
-        self.posterior, self.posterior_list = post, post_l
+        self._posterior, self.posterior_list = post, post_l      # the setter's two, without tolist
         return post
 
     @property
@@ -203,10 +213,10 @@ class RecursiveClassifier:
         return int(np.argmax(self.posterior))
 
     def decide_threshold(self, beta: float) -> int:
-        """The MAP non-healthy hypothesis when 1 - pi_healthy >= beta, else 0 (healthy)."""
-        if 1.0 - self.posterior.item(0) >= beta:
-            return 1 + int(np.argmax(self.posterior[1:]))
-        return 0
+        """The MAP non-healthy hypothesis when 1 - pi_healthy >= beta, else 0 (healthy); of the
+        largest, the first (as argmax). On the list: the Diagnoser decides by it every step."""
+        p = self.posterior_list
+        return p.index(max(p[1:]), 1) if 1.0 - p[0] >= beta else 0
 
     def decide_risk(self) -> int:
         """argmin_j sum_i C[j, i] pi_i (C[j, i]: cost of deciding j when i is true)."""

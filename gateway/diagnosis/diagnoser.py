@@ -277,8 +277,8 @@ class Diagnoser:
             ll[self._sensor_idx] += self.stuck_log_lr
         post = clf.step_loglik(ll)
         post_l = clf.posterior_list
-        if self.rule == "threshold":       # clf.decide_threshold on the list: the first largest fault
-            k = post_l.index(max(post_l[1:]), 1) if 1.0 - post_l[0] >= self.beta else 0
+        if self.rule == "threshold":
+            k = clf.decide_threshold(self.beta)
         elif self.rule == "map":
             k = clf.decide_map()
         else:
