@@ -15,7 +15,7 @@ import math
 
 from gateway.codec.decode import DecodedFrame
 from gateway.contract import AUX_NAMES, AUXILIARY, INPUTS, MEASURED, cycle_time_s
-from gateway.records import MeasurementVector
+from gateway.records import MeasurementVector, all_finite
 
 
 _NAN = math.nan
@@ -94,22 +94,22 @@ class Assembler:
         # A value is used while younger than its limit, else NaN; it is valid when used and not NaN
         # (the arrays' y == y). No arrays: the vector makes them if asked.
         (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
-        yl, vl = self._channels(t, vy, ty, ly, self._min_limit_y)
-        ul, uvl = self._channels(t, vu, tu, lu, self._min_limit_u)
+        yl, vl, y_all = self._channels(t, vy, ty, ly, self._min_limit_y)
+        ul, uvl, u_all = self._channels(t, vu, tu, lu, self._min_limit_u)
         aux = {}
         for name, v, tm, lim in zip(AUX_NAMES, va, ta, la):
             aux[name] = v if t - tm <= lim and v == v else None
-        return MeasurementVector.of_lists(t, yl, vl, ul, uvl, aux)
+        return MeasurementVector.of_lists(t, yl, vl, ul, uvl, aux, y_all, u_all)
 
     @staticmethod
-    def _channels(t: float, values: list, times: list, limits: list, min_limit: float) -> tuple[list, list]:
-        """(values used at t, NaN where stale; valid flags). The usual step, every value fresh and
-        finite, is told by the oldest time against the smallest limit (t - tm <= t - min(times):
-        subtraction is monotonic) and a finite sum; else a loop (not a comprehension: for 5 to 8
-        channels a comprehension's own call, in 3.11, costs more than the appends)."""
-        total = sum(values)
-        if t - min(times) <= min_limit and total - total == 0.0:
-            return list(values), [True] * len(values)
+    def _channels(t: float, values: list, times: list, limits: list, min_limit: float) -> tuple:
+        """(values used at t, NaN where stale; valid flags; True when all are, else None: not known).
+        The usual step, every value fresh and finite, is told by the oldest time against the smallest
+        limit (t - tm <= t - min(times): subtraction is monotonic) and all_finite; else a loop (not a
+        comprehension: for 5 to 8 channels a comprehension's own call, in 3.11, costs more than the
+        appends)."""
+        if t - min(times) <= min_limit and all_finite(values):
+            return list(values), [True] * len(values), True
         out, ok = [], []
         for v, tm, lim in zip(values, times, limits):
             if t - tm <= lim:
@@ -118,4 +118,4 @@ class Assembler:
             else:
                 out.append(_NAN)
                 ok.append(False)
-        return out, ok
+        return out, ok, None

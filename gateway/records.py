@@ -7,6 +7,33 @@ import numpy as np
 from gateway.contract import INPUT_NAMES, MEASURED_NAMES, MODES
 
 
+class MadeOnAccess:
+    """A record's value made on its first access from what the record kept, then stored in the slot
+    named "_" + the attribute's name (None there until made)."""
+
+    def __init__(self, make):
+        self.make = make
+
+    def __set_name__(self, owner, name):
+        self.slot = "_" + name
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        v = getattr(obj, self.slot)
+        if v is None:
+            v = self.make(obj)
+            setattr(obj, self.slot, v)
+        return v
+
+
+def all_finite(values: list) -> bool:
+    """Every value finite, by one sum (NaN or infinite when one is; a sum of finite values that
+    overflows says False too: callers then take their per-value path, which decides right)."""
+    total = sum(values)
+    return total - total == 0.0
+
+
 class MeasurementVector:
     """One estimator step's worth of measurements, assembled from frames of several rates.
 
@@ -25,7 +52,7 @@ class MeasurementVector:
     if something asks for them; most are never asked).
     """
 
-    __slots__ = ("t", "aux", "_y", "_valid", "_u", "_u_valid", "_lists", "_u_all_held")
+    __slots__ = ("t", "aux", "_y", "_valid", "_u", "_u_valid", "_lists", "_y_all_usable", "_u_all_usable")
 
     def __init__(self, t: float, y: np.ndarray, valid: np.ndarray, u: np.ndarray, u_valid: np.ndarray,
                  aux: dict | None = None, _lists: tuple | None = None):
@@ -34,27 +61,32 @@ class MeasurementVector:
         # (y, valid, u, u_valid) as lists, kept by whoever built them or made on the first call of
         # lists(): the per-step consumers work on Python floats, not numpy scalars
         self._lists = _lists
-        self._u_all_held: bool | None = None     # every input valid and finite (hold_inputs: known once)
+        self._y_all_usable = self._u_all_usable = None
 
     @classmethod
-    def of_lists(cls, t: float, y: list, valid: list, u: list, u_valid: list, aux: dict) -> "MeasurementVector":
-        """A vector from its lists (floats, NaN where not valid; Python bools); arrays on demand."""
+    def of_lists(cls, t: float, y: list, valid: list, u: list, u_valid: list, aux: dict,
+                 y_all_usable: bool | None = None, u_all_usable: bool | None = None) -> "MeasurementVector":
+        """A vector from its lists (floats, NaN where not valid; Python bools); arrays on demand.
+        y_all_usable / u_all_usable: every channel / input valid and finite, when the builder knows
+        it already (None: found on first asking)."""
         m = cls.__new__(cls)
         m.t, m.aux, m._lists = t, aux, (y, valid, u, u_valid)
-        m._y = m._valid = m._u = m._u_valid = m._u_all_held = None
+        m._y = m._valid = m._u = m._u_valid = None
+        m._y_all_usable, m._u_all_usable = y_all_usable, u_all_usable
         return m
 
-    def _array(self, slot: str, i: int, dtype) -> np.ndarray:
-        a = getattr(self, slot)
-        if a is None:
-            a = np.array(self._lists[i], dtype)
-            setattr(self, slot, a)
-        return a
+    y = MadeOnAccess(lambda m: np.array(m._lists[0], float))
+    valid = MadeOnAccess(lambda m: np.array(m._lists[1], bool))
+    u = MadeOnAccess(lambda m: np.array(m._lists[2], float))
+    u_valid = MadeOnAccess(lambda m: np.array(m._lists[3], bool))
 
-    y = property(lambda self: self._array("_y", 0, float))
-    valid = property(lambda self: self._array("_valid", 1, bool))
-    u = property(lambda self: self._array("_u", 2, float))
-    u_valid = property(lambda self: self._array("_u_valid", 3, bool))
+    def y_all_usable(self) -> bool:
+        """Every channel valid and finite (the usual vector; found once, or told by the builder)."""
+        ok = self._y_all_usable
+        if ok is None:
+            y, valid, _, _ = self.lists()
+            ok = self._y_all_usable = all_finite(y) and False not in valid
+        return ok
 
     def __repr__(self) -> str:
         y, valid, u, u_valid = self.lists()
@@ -72,11 +104,10 @@ class MeasurementVector:
     def hold_inputs(self, held: list) -> None:
         """held[i] = u[i] where u[i] is valid and finite: the last valid value of each input is held."""
         _, _, u, u_valid = self.lists()
-        all_held = self._u_all_held
-        if all_held is None:     # once per vector (three stages hold its inputs): all valid and finite?
-            total = sum(u)       # NaN or infinite when some value is (or when finite ones overflow:
-            all_held = self._u_all_held = total - total == 0.0 and False not in u_valid   # then the loop)
-        if all_held:             # the usual vector: every input taken
+        ok = self._u_all_usable  # every input valid and finite (found once: three stages hold them)
+        if ok is None:
+            ok = self._u_all_usable = all_finite(u) and False not in u_valid
+        if ok:                   # the usual vector: every input taken
             held[:len(u)] = u
             return
         i = 0

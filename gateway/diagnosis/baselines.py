@@ -205,8 +205,7 @@ class _HealthyModelFilter:
         u = self.u
         m.hold_inputs(u)
         y, valid_in, _, _ = m.lists()
-        total = sum(y)
-        if total - total == 0.0 and False not in valid_in:   # the usual vector: every channel valid, finite
+        if m.y_all_usable():                  # the usual vector: every channel valid and finite
             valid = valid_in
         else:
             valid = [ok and v - v == 0.0 for ok, v in zip(valid_in, y)]     # valid and finite

@@ -18,29 +18,10 @@ from gateway.diagnosis.signature import SIGNATURE_NAMES, START_MODES, STEADY_MOD
 from gateway.estimation.ekf import Ekf, std_of
 from gateway.estimation.model import IA, N_STATE, STATE_NAMES, ApuModel, ModelParams
 from gateway.faults.catalogue import FaultCatalogue
-from gateway.records import MeasurementVector
+from gateway.records import MadeOnAccess, MeasurementVector
 
 H_INDEX = {h: i for i, h in enumerate(HYPOTHESES)}
 S_INDEX = {s: i for i, s in enumerate(SIGNATURE_NAMES)}
-
-
-class _MadeOnAccess:
-    """A DiagnosisStep array made on its first access from what the step kept (then stored)."""
-
-    def __init__(self, make):
-        self.make = make
-
-    def __set_name__(self, owner, name):
-        self.slot = "_" + name
-
-    def __get__(self, obj, cls=None):
-        if obj is None:
-            return self
-        v = getattr(obj, self.slot)
-        if v is None:
-            v = self.make(obj)
-            setattr(obj, self.slot, v)
-        return v
 
 
 class DiagnosisStep:
@@ -79,12 +60,12 @@ class DiagnosisStep:
         check made (the arrays' values; do not modify: the arrays are made from them on access)."""
         return self._lists
 
-    std = _MadeOnAccess(lambda s: std_of(s._P))
-    y_pred = _MadeOnAccess(lambda s: np.array(s._lists[0]))
-    innovation = _MadeOnAccess(lambda s: np.array(s._lists[1]))
-    normalized = _MadeOnAccess(lambda s: np.array(s._lists[2]))
-    gated = _MadeOnAccess(lambda s: np.array(s._lists[3]))
-    stuck = _MadeOnAccess(lambda s: np.array(s._lists[4]))
+    std = MadeOnAccess(lambda s: std_of(s._P))
+    y_pred = MadeOnAccess(lambda s: np.array(s._lists[0]))
+    innovation = MadeOnAccess(lambda s: np.array(s._lists[1]))
+    normalized = MadeOnAccess(lambda s: np.array(s._lists[2]))
+    gated = MadeOnAccess(lambda s: np.array(s._lists[3]))
+    stuck = MadeOnAccess(lambda s: np.array(s._lists[4]))
 
 
 def build_likelihood(cc: dict, d: int = len(SIGNATURE_NAMES)) -> GaussianMixtureLikelihood:
