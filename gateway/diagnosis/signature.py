@@ -155,10 +155,9 @@ class SignatureTracker:
         self.transient_hold_s = transient_hold_s
         self.steps = np.array([setpoint_step_rpm, load_step_kw, bleed_step_pct])
         self._steps = (float(setpoint_step_rpm), float(load_step_kw), float(bleed_step_pct))
-        self._inv_scale = 1.0 / self.scale
         # step() works on plain Python lists of the 7 components: numpy's per-call overhead dominates on
         # arrays this small, and + - * / on Python floats give the same float64 bits as numpy's elementwise ones
-        self._inv_scale_l = self._inv_scale.tolist()
+        self._inv_scale = (1.0 / self.scale).tolist()
         self.freeze_below_healthy = freeze_below_healthy
         self.warmup_s = warmup_s
         self.settle_s = settle_s
@@ -297,7 +296,7 @@ class SignatureTracker:
         self.in_hold = steady and self.transient
         ref[I_ACCEL] = 0.0
         self._ref = ref
-        sig = _scaled_deviation(theta, ref, self._inv_scale_l)
+        sig = _scaled_deviation(theta, ref, self._inv_scale)
         if sig[I_ACCEL] < 0.0:
             sig[I_ACCEL] = 0.0      # a start faster than the healthy curve is no fault
         res = self.fuel_command_resolution_pct
