@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import operator
 
 import numpy as np
 
@@ -92,12 +91,11 @@ class Table1Series:
         self._steps = 0
         self.meas = [([], []) for _ in self.names]
         self.est = [([], []) for _ in self.names]
-        # per name, (index, the append of its times, of its values): bound once, not looked up per step
+        # per name, (index or name, the append of its times, of its values): bound once, not looked up per step
         self._meas_appends = [(i, ts.append, vs.append) for i, (ts, vs) in zip(self._mi, self.meas)]
         self._est_appends: list = []
-        self._truth_rows: list[tuple] = []          # (t, value per name) of each truth record
-        self._truth_of = operator.itemgetter("t", *self.names)
-        self._truth_partial = False                 # some record lacks a value (None or missing)
+        self.truth = [([], []) for _ in self.names]
+        self._truth_appends = [(n, ts.append, vs.append) for n, (ts, vs) in zip(self.names, self.truth)]
 
     def add_step(self, m, step) -> None:
         t = m.t
@@ -123,28 +121,14 @@ class Table1Series:
                 add_v(v)
 
     def add_truth(self, rec: dict) -> None:
-        """One truth record (a row of its time and values: a third of the appends of a list per name)."""
-        try:
-            row = self._truth_of(rec)
-        except KeyError:                                   # a record without some name: None there
-            row = (rec["t"],) + tuple(rec.get(n) for n in self.names)
-        if None in row:
-            self._truth_partial = True
-        self._truth_rows.append(row)
-
-    def _truth_series(self) -> dict:
-        """name -> (t, value) arrays where the truth has a value (not None; NaN is a value)."""
-        rows = self._truth_rows
-        if self._truth_partial:                            # per name, the records that carry it
-            out = {}
-            for j, n in enumerate(self.names, start=1):
-                kept = [r for r in rows if r[j] is not None]
-                out[n] = (np.array([r[0] for r in kept], float), np.array([r[j] for r in kept], float))
-            return out
-        a = np.array(rows, float).reshape(len(rows), 1 + len(self.names))
-        return {n: (a[:, 0].copy(), a[:, j].copy()) for j, n in enumerate(self.names, start=1)}
+        t = rec["t"]
+        for n, add_t, add_v in self._truth_appends:
+            v = rec.get(n)
+            if v is not None:
+                add_t(t)
+                add_v(v)
 
     def table(self, t_from: float | None = None) -> dict:
         def arrays(cols):
             return {n: (np.asarray(ts, float), np.asarray(vs, float)) for n, (ts, vs) in zip(self.names, cols)}
-        return rmse_from_series(arrays(self.meas), arrays(self.est), self._truth_series(), self.names, t_from)
+        return rmse_from_series(arrays(self.meas), arrays(self.est), arrays(self.truth), self.names, t_from)
