@@ -130,8 +130,9 @@ def _named(names, values) -> dict:
 
 class Pipeline:
     def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus",
-                 trend: bool = True):
+                 trend: bool = True, unit_history=None):
         """listen_only: transmit nothing (and encode nothing: the frames would go nowhere).
+        unit_history: the unit's healthy cycles (gateway.diagnosis.reference.UnitHistory), None for a new unit.
         trend: run the TrendMonitor (/apu/trend, /apu/forecast); off where nothing reads them
         (the evaluation scores the diagnosis of single cycles)."""
         self.db = db
@@ -144,7 +145,7 @@ class Pipeline:
         self.decoder = FastDecoder(db)
         self.counters = CounterMonitor()
         self.assembler = Assembler(db, a["step_s"], a["stale_factor"], a["max_gap_s"])
-        self.diagnoser = Diagnoser(config)
+        self.diagnoser = Diagnoser(config, unit_history)
         self.catalogue = FaultCatalogue.default()
         self.encoder = GatewayEncoder(db)
         self.own_ids = self.encoder.own_ids

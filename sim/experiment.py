@@ -1,7 +1,14 @@
 """The paper's experiment: draw test cycles, run each through the CAN path and the gateway, score them.
 
-Each cycle is a fresh bench-ECU scenario (its own seed, unit-to-unit spread, operating profile and,
-for a faulty cycle, fault type, onset and magnitude in the incipient ranges). Its frames are
+Units and their history: the test cycles belong to `units` APUs of the type (each drawn once with the
+unit-to-unit spread); every unit first runs `history` healthy cycles through the gateway, and those in
+which no fault was raised become its healthy history (what `--unit SN` keeps in the trend store), which
+the diagnosis' reference is narrowed by in the unit's test cycles. units = 0: every cycle a new unit
+without history. Faults begin in every phase of a cycle (sim.faults.ONSET_PHASES): already there at
+power-on, in the start, in running and load steps, in the cool-down.
+
+Each cycle is its own bench-ECU scenario (its own seed, operating profile and ambient and, for a faulty
+cycle, fault type, onset phase, onset and magnitude in the incipient ranges). Its frames are
 DBC-encoded by the simulated ECU, decoded and diagnosed by the same `gateway.pipeline.Pipeline`
 that runs live; the baselines observe the same measurement vectors. Nothing of the simulator's
 floats reaches the estimator except through the frames.
@@ -18,6 +25,7 @@ import numpy as np
 
 from gateway.contract import FAULTS, HYPOTHESES
 from gateway.evaluation.metrics import CycleOutcome
+from sim.faults import ONSET_PHASES
 
 
 @dataclass
@@ -32,6 +40,10 @@ class Protocol:
     jitter_ms: float = 0.0
     duration_s: float = 150.0
     via_bus: bool = False
+    units: int = 30
+    history: int = 3
+    apu_type: str = "apu131"
+    phases: tuple = ONSET_PHASES
 
 
 @dataclass
@@ -39,6 +51,29 @@ class CycleSpec:
     index: int
     seed: int
     fault: str | None
+    unit: int = -1              # -1: a new unit of its own (no history)
+    phase: str | None = None    # the onset phase of its fault
+    role: str = "test"          # or "history": a healthy cycle of the unit before its test cycles
+
+
+def unit_seed(p: Protocol, unit: int) -> int:
+    return int(np.random.SeedSequence([p.seed, 0x5E1A1, unit]).generate_state(1)[0])
+
+
+def unit_file(p: Protocol, unit: int) -> str:
+    """The unit's APU type file (drawn once from the type with the protocol's spread)."""
+    from sim.degrade import unit_type_file
+    return str(unit_type_file(p.apu_type, p.mismatch, unit_seed(p, unit)))
+
+
+def draw_history(p: Protocol) -> list[CycleSpec]:
+    """Every unit's healthy history cycles (seeds of their own, apart from the test cycles')."""
+    out = []
+    for u in range(p.units):
+        for h in range(p.history):
+            seed = int(np.random.SeedSequence([p.seed, 0x415, u, h]).generate_state(1)[0])
+            out.append(CycleSpec(-1 - len(out), seed, None, u, None, "history"))
+    return out
 
 
 def draw_cycles(p: Protocol) -> list[CycleSpec]:
@@ -46,10 +81,16 @@ def draw_cycles(p: Protocol) -> list[CycleSpec]:
     if not 0 <= p.faulty <= p.cycles:
         raise ValueError(f"--faulty {p.faulty} must be between 0 and --cycles {p.cycles}")
     rng = np.random.default_rng(p.seed)
-    faults = [FAULTS[i % len(FAULTS)] for i in range(p.faulty)] + [None] * (p.cycles - p.faulty)
-    order = rng.permutation(len(faults))
-    seeds = rng.integers(0, 2**31 - 1, size=len(faults))
-    return [CycleSpec(i, int(seeds[i]), faults[order[i]]) for i in range(len(faults))]
+    phases = list(p.phases)
+    kinds = []
+    for i in range(p.faulty):
+        f = FAULTS[i % len(FAULTS)]
+        kinds.append((f, "start" if f == "hung_start" else phases[(i // len(FAULTS)) % len(phases)]))
+    kinds += [(None, None)] * (p.cycles - p.faulty)
+    order = rng.permutation(len(kinds))
+    seeds = rng.integers(0, 2**31 - 1, size=len(kinds))
+    return [CycleSpec(i, int(seeds[i]), kinds[order[i]][0], i % p.units if p.units > 0 else -1, kinds[order[i]][1])
+            for i in range(len(kinds))]
 
 
 class ScoreTracker:
@@ -122,23 +163,41 @@ def _blocks(it, n: int):
         yield block
 
 
-def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> dict:
-    """One cycle through the CAN path and the gateway. Returns plain data (picklable)."""
+def cycle_scenario(spec: CycleSpec, p: Protocol):
+    """The cycle's scenario: its unit (or a new one), its profile, and its fault begun in its phase."""
+    from dataclasses import replace
+
+    from sim.faults import RAMP_RANGES, onset_in_phase
+    from sim.scenario import _streams, random_scenario, resolve
+
+    unit = dict(apu_type=unit_file(p, spec.unit), mismatch=0.0) if spec.unit >= 0 else \
+        dict(apu_type=p.apu_type, mismatch=p.mismatch)
+    sc = random_scenario(spec.seed, fault=spec.fault, duration_s=p.duration_s, noise_scale=p.noise_scale,
+                         drop_rate=p.drop_rate, jitter_ms=p.jitter_ms, **unit)
+    if spec.fault and spec.fault != "hung_start" and spec.phase is not None:
+        key = "sensor_fault.drift" if sc.kind == "drift" else spec.fault
+        rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 0x0A5E7]))
+        onset, ramp = onset_in_phase(spec.phase, rng, sc.profile, p.duration_s, RAMP_RANGES[key])
+        sc = resolve(replace(sc, onset_s=onset, ramp_s=ramp))
+    return sc
+
+
+def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False, history=None) -> dict:
+    """One cycle through the CAN path and the gateway (history: its unit's UnitHistory). Plain data back."""
     from gateway.contract import load_database
     from gateway.evaluation.rmse import Table1Series
     from gateway.pipeline import CollectingSink, Pipeline
-    from sim.scenario import ScenarioRun, random_scenario
+    from sim.scenario import ScenarioRun
 
     db = load_database()
-    sc = random_scenario(spec.seed, fault=spec.fault, duration_s=p.duration_s, mismatch=p.mismatch,
-                         noise_scale=p.noise_scale, drop_rate=p.drop_rate, jitter_ms=p.jitter_ms)
+    sc = cycle_scenario(spec, p)
     # Table 1's series come straight from the vectors and steps (Table1Series: the values the
     # pipeline would log); its records are collected only for the figures' trace cycles
     topics = {"/apu/measurement", "/apu/estimate", "/apu/posterior"} if traces else set()
     sink = CollectingSink(keep_frames=False, topics=topics)
     # listen-only and without the trend monitor: nothing reads the gateway's frames or the trend
     # records here, and the decisions do not depend on either
-    pipe = Pipeline(db, cfg, sink, ts_source="recorded", listen_only=True, trend=False)
+    pipe = Pipeline(db, cfg, sink, ts_source="recorded", listen_only=True, trend=False, unit_history=history)
     table1 = Table1Series(estimator_every_n=pipe.estimator_every_n)
     add_step = table1.add_step
     run = ScenarioRun(sc)
@@ -206,6 +265,8 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False) -> 
                      "sse_ekf": v["ekf"] ** 2 * v["n"] if v["n"] else 0.0, "n": v["n"]} for k, v in table.items()},
         "frames": {"sent": frames, "received": pipe.stats.frames_rx, "decoded": pipe.stats.decoded,
                    "errors": pipe.stats.error_total()},
+        "raised": sorted(pipe.diagnoser.alarms.occurrences),
+        "reference_record": (lambda r: r.as_dict() if r is not None else None)(pipe.diagnoser.reference.cycle_record()),
     }
     if traces:
         out["traces"] = {"measurement": sink.records.get("/apu/measurement", []),

@@ -52,8 +52,39 @@ RAMP_RANGES: dict[str, tuple[float, float]] = {
     "sensor_fault": (0.0, 0.0),         # bias: step; stuck: freeze
     "sensor_fault.drift": (20.0, 60.0),
 }
-ONSET_FRACTION = (0.25, 0.70)   # onset drawn in this fraction of the duration ...
+ONSET_FRACTION = (0.25, 0.70)   # a fault's default onset is drawn in this fraction of the duration ...
 EARLIEST_ONSET_S = 40.0         # ... and not before the start is over (except hung_start: 0)
+
+# The evaluation's onset phases: a fault can be there at any time of a cycle.
+ONSET_PHASES: tuple[str, ...] = ("poweron", "start", "run", "cooldown")
+START_WINDOW_S = (3.0, 25.0)    # onsets "in the start": after the first light-off, before the start ends (~33 s)
+START_RAMP_MAX_S = 10.0
+
+
+def onset_in_phase(phase: str, rng: np.random.Generator, profile, duration_s: float,
+                   ramp_range: tuple[float, float]) -> tuple[float, float]:
+    """(onset, ramp) of a fault that begins in `phase` of a cycle with this operating profile:
+    poweron  already there when the APU is started (onset 0, no ramp: the unit arrives with it);
+    start    during the start, ramping over at most 10 s;
+    run      in running and load steps (40 s to the cool-down), the fault's own ramp range;
+    cooldown within the cool-down (the loads off, 100 % speed), ramping over at most 2 s."""
+    u, v = float(rng.random()), float(rng.random())
+    lo_r, hi_r = ramp_range
+    if phase == "poweron":
+        return 0.0, 0.0
+    if phase == "start":
+        a, b = START_WINDOW_S
+        return round(a + u * (b - a), 3), round(min(lo_r + v * (hi_r - lo_r), START_RAMP_MAX_S), 3)
+    end_run = profile.cooldown_at_s if profile.cooldown_at_s is not None else duration_s
+    if phase == "run":
+        a, b = EARLIEST_ONSET_S, max(EARLIEST_ONSET_S, end_run - 10.0)
+        return round(a + u * (b - a), 3), round(lo_r + v * (hi_r - lo_r), 3)
+    if phase == "cooldown":
+        if profile.cooldown_at_s is None or profile.shutdown_at_s is None:
+            raise UsageError("a cool-down onset needs a cycle with a cool-down (a longer --duration)")
+        a, b = profile.cooldown_at_s + 1.0, max(profile.cooldown_at_s + 1.0, profile.shutdown_at_s - 6.0)
+        return round(a + u * (b - a), 3), round(min(lo_r + v * (hi_r - lo_r), 2.0), 3)
+    raise UsageError(f"onset phase {phase!r}: use one of {', '.join(ONSET_PHASES)}")
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from gateway.pipeline import Pipeline
 from gateway.runtime.replay import replay_file
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
+from gateway.trend.unit_reference import load_history, remember_cycle
 
 
 def _forecast_lines(events: list[str]) -> list[tuple[float, str]]:
@@ -53,7 +54,9 @@ examples:
         parser.add_argument("--include-tx", action="store_true",
                             help="also feed frames the recording marks as transmitted (normally skipped)")
         parser.add_argument("--json", action="store_true", help="print the timeline as JSON lines")
-        parser.add_argument("--unit", help="APU serial number: the replay's trend records go into the trend store")
+        parser.add_argument("--unit", help="APU serial number: the diagnosis' reference is narrowed by the unit's "
+                                           "healthy history in the trend store, and the replay's trend records "
+                                           "(and, if healthy, its reference record) go into it")
         parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
 
     def run(self, args) -> int:
@@ -67,7 +70,9 @@ examples:
             raise UsageError(f"--log {args.log}: would overwrite the file being replayed")
         log = open_log(args.log, dbc_path, cfg, {"mode": "replay", "source": str(src), "unit": args.unit or ""})
         timeline = TimelineSink()
-        pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline), ts_source="recorded")
+        store_path = args.store or DEFAULT_STORE
+        pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline), ts_source="recorded",
+                            unit_history=load_history(store_path, args.unit))
         pipeline.log = log
         try:
             res = replay_file(src, pipeline, realtime=args.realtime, include_tx=args.include_tx)
@@ -92,9 +97,10 @@ examples:
                 print(line)
         if args.unit and res.frames:
             source = log_source_key(src) if src.suffix == ".mcap" else "file-sha256:" + _sha256(src)
-            with TrendStore(args.store or DEFAULT_STORE) as store:
+            with TrendStore(store_path) as store:
                 n = store.add(args.unit, pipeline.trend.records, source)
             print(f"apugw replay: {n} trend record(s) of unit {args.unit} stored", file=sys.stderr)
+            print(f"apugw replay: {remember_cycle(store_path, args.unit, source, pipeline.diagnoser)}", file=sys.stderr)
         st = pipeline.stats
         rate = res.frames / res.wall_s if res.wall_s > 0 else 0.0
         print(f"apugw replay: {res.frames:,} frames in {res.wall_s:.2f} s ({rate:,.0f} frames/s), "

@@ -12,6 +12,7 @@ from gateway.pipeline import Pipeline
 from gateway.runtime.live import StopFlag, run_live, tune_socketcan
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
+from gateway.trend.unit_reference import load_history, remember_cycle
 
 
 class RunCommand:
@@ -57,7 +58,9 @@ examples:
             raise
         timeline = TimelineSink()
         sink = TeeSink(log if log is not None else NullSink(), timeline)
-        pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus")
+        store_path = args.store or DEFAULT_STORE
+        pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus",
+                            unit_history=load_history(store_path, args.unit))
         pipeline.log = log
         info = tune_socketcan(bus)
         first = [bus]
@@ -94,9 +97,10 @@ examples:
         idle()
         if args.unit:
             source = log_source_key(log_path) if log is not None else f"live:{kw}:{time.time_ns()}"
-            with TrendStore(args.store or DEFAULT_STORE) as store:
+            with TrendStore(store_path) as store:
                 n = store.add(args.unit, pipeline.trend.records, source)
             print(f"apugw run: {n} trend record(s) of unit {args.unit} stored", file=sys.stderr)
+            print(f"apugw run: {remember_cycle(store_path, args.unit, source, pipeline.diagnoser)}", file=sys.stderr)
         st = pipeline.stats
         print(f"apugw run: {st.frames_rx} frames received, {st.frames_tx} sent, {st.error_total()} frame errors, "
               f"{st.clashes} id clashes, {res.reconnects} reconnects; health {pipeline.health_state}", file=sys.stderr)

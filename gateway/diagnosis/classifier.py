@@ -139,6 +139,16 @@ def transition_matrix(n_hyp: int, dt: float, onset_rate: float, clear_rate: floa
     return M
 
 
+def decide_threshold(p: list[float], beta: float) -> int:
+    """The MAP non-healthy hypothesis when 1 - p[0] >= beta, else 0 (healthy); of the largest, the first."""
+    return p.index(max(p[1:]), 1) if 1.0 - p[0] >= beta else 0
+
+
+def decide_risk(cost: np.ndarray, p) -> int:
+    """argmin_j sum_i C[j, i] p_i (C[j, i]: cost of deciding j when i is true)."""
+    return int(np.argmin(cost @ np.asarray(p, float)))
+
+
 class RecursiveClassifier:
     """pi_k ∝ L_k^kappa ⊙ (M^T pi_{k-1}), in the log domain; decisions by MAP, threshold, risk."""
 
@@ -215,12 +225,11 @@ class RecursiveClassifier:
     def decide_threshold(self, beta: float) -> int:
         """The MAP non-healthy hypothesis when 1 - pi_healthy >= beta, else 0 (healthy); of the
         largest, the first (as argmax). On the list: the Diagnoser decides by it every step."""
-        p = self.posterior_list
-        return p.index(max(p[1:]), 1) if 1.0 - p[0] >= beta else 0
+        return decide_threshold(self.posterior_list, beta)
 
     def decide_risk(self) -> int:
         """argmin_j sum_i C[j, i] pi_i (C[j, i]: cost of deciding j when i is true)."""
-        return int(np.argmin(self.cost @ self.posterior))
+        return decide_risk(self.cost, self.posterior)
 
 
-__all__ = ["GaussianMixtureLikelihood", "RecursiveClassifier", "transition_matrix", "logsumexp", "HYPOTHESES"]
+__all__ = ["GaussianMixtureLikelihood", "RecursiveClassifier", "decide_threshold", "decide_risk", "transition_matrix", "logsumexp", "HYPOTHESES"]

@@ -13,10 +13,14 @@ import numpy as np
 
 from gateway.contract import FAULTS, HYPOTHESES
 from gateway.diagnosis.alarms import AlarmLatch, FaultEvent
-from gateway.diagnosis.classifier import GaussianMixtureLikelihood, RecursiveClassifier, transition_matrix
+from gateway.diagnosis.classifier import (GaussianMixtureLikelihood, RecursiveClassifier, decide_risk,
+                                          decide_threshold, transition_matrix)
+from gateway.diagnosis.reference import (AbsoluteLikelihood, AbsoluteTest, TypeReference, UnitHistory,
+                                         OIL_TEMP_REF_C, fault_directions, fuse)
 from gateway.diagnosis.signature import SIGNATURE_NAMES, START_MODES, STEADY_MODES, SignatureTracker
 from gateway.estimation.ekf import Ekf, std_of
-from gateway.estimation.model import IA, N_STATE, STATE_NAMES, ApuModel, ModelParams
+from gateway.estimation.model import HEALTH as HEALTH_SLICE
+from gateway.estimation.model import IA, IW, N_STATE, STATE_NAMES, ApuModel, ModelParams
 from gateway.faults.catalogue import FaultCatalogue
 from gateway.records import MadeOnAccess, MeasurementVector
 
@@ -69,42 +73,17 @@ class DiagnosisStep:
 
 
 def build_likelihood(cc: dict, d: int = len(SIGNATURE_NAMES)) -> GaussianMixtureLikelihood:
-    """The mixture components of every hypothesis from [classifier] (see classifier.py)."""
+    """The mixture components of every hypothesis from [classifier] (see classifier.py): healthy N(0, S0),
+    each fault's directions u with magnitude m ~ N(mu, s^2) along them, N(mu u, S0 + s^2 u u^T), and
+    `unknown` N(0, S0 unknown_inflation)."""
     sig0 = np.asarray(cc["healthy_sigma"], float)
     S0 = np.diag(sig0 ** 2)
-    mags = dict(zip(FAULTS, np.asarray(cc["fault_magnitude"], float)))
-    spreads = dict(zip(FAULTS, np.asarray(cc["fault_spread"], float)))
-    means, covs, weights, owner = [], [], [], []
-
-    def unit(**kw):
-        v = np.zeros(d)
-        for k, val in kw.items():
-            v[S_INDEX[k]] = val
-        return v / np.linalg.norm(v)
-
-    def add(hyp, directions):
-        m, s = mags[hyp], spreads[hyp]
-        for dvec in directions:
-            means.append(m * dvec)
-            covs.append(S0 + s * s * np.outer(dvec, dvec))
-            weights.append(1.0 / len(directions))
-            owner.append(H_INDEX[hyp])
-
-    means.append(np.zeros(d)); covs.append(S0); weights.append(1.0); owner.append(0)
-    ce = float(cc.get("overtemp_fuel_coupling", 0.0))
-    add("egt_overtemp", [unit(egt_offset=1.0, fuel_excess=ce)])
-    add("hung_start", [unit(accel_deficit=1.0)])
-    add("oil_pressure_drop", [unit(oil_offset=-1.0)])
-    c = float(cc["fuel_egt_coupling"])
-    add("fuel_flow_anomaly", [unit(fuel_metering=1.0, egt_offset=c), unit(fuel_metering=-1.0, egt_offset=-c)])
-    add("high_vibration", [unit(vib_excess=1.0)])
-    cs = float(cc["fuel_sensor_egt_coupling"])
-    cf = float(cc.get("fuel_sensor_fuel_coupling", 0.0))
-    sensor_dirs = []
-    for sign in (1.0, -1.0):
-        sensor_dirs += [unit(speed_offset=sign), unit(egt_offset=sign), unit(oil_offset=sign),
-                        unit(fuel_metering=sign, egt_offset=sign * cs, fuel_excess=sign * cf), unit(vib_excess=sign)]
-    add("sensor_fault", sensor_dirs)
+    means, covs, weights, owner = [np.zeros(d)], [S0], [1.0], [0]
+    for hyp, u, m, s, w in fault_directions(cc, d):
+        means.append(m * u)
+        covs.append(S0 + s * s * np.outer(u, u))
+        weights.append(w)
+        owner.append(H_INDEX[hyp])
     means.append(np.zeros(d)); covs.append(S0 * float(cc["unknown_inflation"]))
     weights.append(1.0); owner.append(H_INDEX["unknown"])
     return GaussianMixtureLikelihood(np.array(means), np.array(covs), np.array(weights), np.array(owner),
@@ -145,7 +124,8 @@ def build_ekf(cfg: dict, model: ApuModel | None = None) -> Ekf:
 class Diagnoser:
     """The whole diagnosis chain for one APU."""
 
-    def __init__(self, config: dict | None = None):
+    def __init__(self, config: dict | None = None, history: UnitHistory | None = None):
+        """history: the unit's healthy cycles (per serial number, from the trend store); None: a new unit."""
         if config is None:
             from gateway.config import load_config
             config = load_config()
@@ -165,6 +145,14 @@ class Diagnoser:
             float(sc.get("op_learn_p_healthy", 0.9)), float(sc.get("fuel_command_resolution_pct", 0.0)),
             sc.get("tau_ref_hold_s"), float(sc.get("fuel_carry_lookback_s", 0.0)))
         self.hold_evidence_weight = float(cc.get("hold_evidence_weight", 1.0))
+        # the reference from outside the run (the type's healthy theta, the unit's history)
+        rc = config["reference"]
+        self.reference = AbsoluteTest(TypeReference.from_config(rc), AbsoluteLikelihood(HYPOTHESES, cc),
+                                      history, float(rc["evidence_weight"]))
+        self._inv_scale = 1.0 / np.asarray(sc["scale"], float)
+        self.prior_fault = float(rc["prior_fault"])
+        self._oil_temp = OIL_TEMP_REF_C
+        self._posterior: list = list(self.classifier.posterior_list)
         self.catalogue = FaultCatalogue.default()
         self.alarms = AlarmLatch(float(ac["raise_s"]), float(ac["clear_s"]), float(ac["clear_probability"]),
                                  float(ac["advisory_probability"]), self.catalogue)
@@ -244,8 +232,7 @@ class Diagnoser:
         ekf.step(t, yl, use_l, ul, q)
         x = ekf.x
         clf = self.classifier
-        post_prev_healthy = clf.posterior_list[0]
-        sig = self.signature.step(t, dt if dt > 0.0 else 0.0, x, ul, post_prev_healthy)
+        sig = self.signature.step(t, dt if dt > 0.0 else 0.0, x, ul, self._posterior[0])
         sig_ll = clf.lik.loglik_list(sig)                # log p(s_k | F_i): the signature's evidence
         ll = sig_ll
         if self.signature.in_hold and self.hold_evidence_weight < 1.0:
@@ -256,14 +243,21 @@ class Diagnoser:
         if any_stuck:
             ll = list(ll)
             ll[self._sensor_idx] += self.stuck_log_lr
-        post = clf.step_loglik(ll)
-        post_l = clf.posterior_list
+        clf.step_loglik(ll)
+        theta = np.append(x[HEALTH_SLICE], x[IW]) * self._inv_scale
+        oil_t = m.aux.get("oil_temp")
+        if oil_t is not None:
+            self._oil_temp = oil_t                       # the last valid value, held
+        abs_ll = self.reference.step(dt, theta, mode, ul[8], ul, self._oil_temp, self.signature.settled(t))
+        post_l = fuse(clf.posterior_list, abs_ll, self.prior_fault)       # within-run posterior x the absolute likelihood
+        self._posterior = post_l
+        post = np.array(post_l)
         if self.rule == "threshold":
-            k = clf.decide_threshold(self.beta)
+            k = decide_threshold(post_l, self.beta)
         elif self.rule == "map":
-            k = clf.decide_map()
+            k = post_l.index(max(post_l))
         else:
-            k = clf.decide_risk()
+            k = decide_risk(clf.cost, post_l)
         decision = HYPOTHESES[k]
         dq_ok = not (any_stuck or long_invalid)
         events: list[FaultEvent] = self.alarms.step(t, decision, post_l, dq_ok)

@@ -198,6 +198,12 @@ class SignatureTracker:
         self.fuel_carry_lookback_s = float(fuel_carry_lookback_s)
         self._fuel_hist: deque = deque()
 
+    def settled(self, t: float) -> bool:
+        """In a steady mode, past the warm-up and the settling after the start, outside an operating-point
+        hold: the health estimates describe this operating point (after the last step's own)."""
+        return (not self.transient and self._t0 is not None and t - self._t0 >= self.warmup_s
+                and t >= self._settle_until)
+
     @property
     def reference(self) -> np.ndarray | None:
         """theta_ref as a new float64 array (None before the first step); the tracker keeps it as a list."""

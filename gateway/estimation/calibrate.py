@@ -194,14 +194,40 @@ def fit_spool_down(runs: list[_Run]) -> tuple[float, float]:
     if len(b) < 10:
         return 6.6e-6, 0.0066
     c, d = np.linalg.lstsq(A, b, rcond=None)[0]
-    return float(max(c, 1e-9)), float(max(d, 1e-4))
+    return float(max(c, SPOOL_C_MIN)), float(max(d, SPOOL_D_MIN))
+
+
+GRID = np.geomspace(0.05, 8.0, 20)     # the time constants' search grid [s]
+SPOOL_C_MIN, SPOOL_D_MIN = 1e-9, 1e-4  # fit_spool_down's floors
+
+
+def rated_speed(runs: list[list[MeasurementVector]], default: float) -> float:
+    """n_ref: the median speed set point in RUN and LOAD (the governed 100 % speed) [rpm]."""
+    sp = [m.u[1] for r in runs for m in r if m.u[U_MODE] in (3.0, 4.0) and m.u_valid[1] and m.u[1] > 0]
+    return float(np.median(sp)) if sp else float(default)
+
+
+def at_bounds(params: ModelParams, grid: np.ndarray = GRID) -> list[str]:
+    """The coefficients that the fit left at a bound of its search (a sign that the model and the
+    data disagree there: the coefficient then describes the bound, not the unit)."""
+    notes = []
+    for k in ("tau_n", "tau_t", "tau_p", "tau_w", "tau_v"):
+        v = getattr(params, k)
+        if v <= grid[0] * (1 + 1e-9) or v >= grid[-1] * (1 - 1e-9):
+            notes.append(f"{k} = {v:.4g} s is at the bound of its search [{grid[0]:g}, {grid[-1]:g}] s")
+    if params.spool_c <= SPOOL_C_MIN * (1 + 1e-9):
+        notes.append(f"spool_c = {params.spool_c:.3g} is at its floor {SPOOL_C_MIN:g} (no quadratic drag seen)")
+    if params.spool_d <= SPOOL_D_MIN * (1 + 1e-9):
+        notes.append(f"spool_d = {params.spool_d:.3g} is at its floor {SPOOL_D_MIN:g}")
+    return notes
 
 
 def calibrate(runs: list[list[MeasurementVector]], base: ModelParams | None = None,
               grid: np.ndarray | None = None) -> ModelParams:
     """All coefficients of the model from healthy runs (see the module docstring)."""
     base = base or ModelParams()
-    grid = np.geomspace(0.05, 8.0, 20) if grid is None else grid
+    grid = GRID if grid is None else grid
+    base = replace(base, n_ref=rated_speed(runs, base.n_ref))
     rs = [_Run(r, base.n_ref, base.nr_min) for r in runs]
     # fuel and EGT: fitted where the faults are looked for (steady modes); the pump and the
     # vibration need the whole speed range, so the start is in their fit
@@ -232,7 +258,7 @@ def noise_sigmas(runs: list[list[MeasurementVector]]) -> np.ndarray:
 
 # -- the driver: recorded healthy logs -> [model] table ---------------------------------------------
 
-MODEL_KEYS = ("tau_n", "tau_t", "tau_p", "tau_w", "tau_v", "w0", "w1", "e0", "et", "e1", "eb", "el",
+MODEL_KEYS = ("n_ref", "tau_n", "tau_t", "tau_p", "tau_w", "tau_v", "w0", "w1", "e0", "et", "e1", "eb", "el",
               "p0", "p1", "p2", "v0", "v2", "start_curve", "spool_c", "spool_d")
 
 

@@ -149,3 +149,17 @@ def summarise(outcomes: list[CycleOutcome], beta: float | None, labels: list[str
     out["detection_delay_s"] = delays(outcomes)
     out["false_alarms_per_hour"] = false_alarms_per_hour(outcomes)
     return out
+
+
+def by_group(groups: dict[str, list[CycleOutcome]], beta: float | None, labels: list[str]) -> dict:
+    """Per group of faulty cycles (an onset phase): cycles, sensitivity, isolation accuracy and the median
+    detection delay."""
+    out = {}
+    for name, outcomes in groups.items():
+        if not outcomes:
+            continue
+        r = rates(confusion(outcomes, beta))
+        iso, _ = isolation(outcomes, beta, labels)
+        out[name] = {"cycles": len(outcomes), "sensitivity": r["sensitivity"], "isolation_accuracy": iso,
+                     "detection_delay_s_median": delays(outcomes)["median"]}
+    return out

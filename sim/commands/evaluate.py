@@ -16,7 +16,8 @@ from gateway.commands.common import add_common_arguments, load_inputs
 from gateway.config import strip_ranges
 from gateway.contract import FAULTS
 from gateway.errors import UsageError
-from gateway.evaluation.metrics import CycleOutcome, summarise
+from gateway.evaluation.metrics import CycleOutcome, by_group, summarise
+from sim.faults import ONSET_PHASES
 
 PAPER = {"accuracy": 0.9583, "sensitivity": 0.95, "specificity": 0.9625, "ppv": 0.927, "npv": 0.975, "auc": 0.956,
          "confusion": {"tp": 38, "fp": 3, "fn": 2, "tn": 77},
@@ -51,10 +52,78 @@ def _cycles_gc() -> tuple:
     return old
 
 
-def _work(spec_and_traces):
+def _work(job):
     from sim.experiment import run_cycle
-    spec, traces = spec_and_traces
-    return run_cycle(spec, _PROTO, _CFG, traces=traces)
+    spec, traces, history = job
+    return run_cycle(spec, _PROTO, _CFG, traces=traces, history=history)
+
+
+def _run_jobs(jobs: list, cfg, proto, n_jobs: int, on_result, label: str) -> None:
+    """Every job through _work, on n_jobs processes (1: in this one); on_result(result) as each ends."""
+    wall0 = time.perf_counter()
+    if n_jobs == 1:
+        _use(cfg, proto)
+        old = _cycles_gc()
+        try:
+            for k, j in enumerate(jobs):
+                on_result(_work(j))
+                _progress(k + 1, len(jobs), wall0, label)
+        finally:                       # this process goes on (a test, a notebook): as it was
+            gc.unfreeze()
+            gc.set_threshold(*old)
+        return
+    with ProcessPoolExecutor(max_workers=n_jobs, initializer=_init, initargs=(cfg, proto)) as ex:
+        futs = [ex.submit(_work, j) for j in jobs]
+        for k, f in enumerate(as_completed(futs)):
+            on_result(f.result())
+            _progress(k + 1, len(jobs), wall0, label)
+
+
+def _write_healthy_log(job) -> str:
+    """One healthy calibration cycle of the protocol's type (a new unit each) as an MCAP file."""
+    from sim.commands.sim import _record_mcap
+    from sim.scenario import ScenarioRun, random_scenario
+    seed, path, proto = job
+    sc = random_scenario(seed, fault=None, duration_s=proto.duration_s, mismatch=proto.mismatch,
+                         apu_type=proto.apu_type, noise_scale=proto.noise_scale)
+    if _record_mcap(ScenarioRun(sc), Path(path), None) is None:
+        raise RuntimeError(f"{path}: could not be written")
+    return path
+
+
+def calibrate_first(proto, n: int, folder: Path, n_jobs: int) -> dict:
+    """`apugw calibrate` on n healthy cycles of proto.apu_type (seeds apart from the test seeds); the
+    configuration the type file it wrote gives."""
+    import numpy as np
+
+    from gateway.calibration.type_file import calibrate_type, type_toml
+    from gateway.config import load_config
+    folder.mkdir(parents=True, exist_ok=True)
+    seeds = np.random.SeedSequence([proto.seed, 0xCA1]).generate_state(n)
+    name = Path(proto.apu_type).stem
+    jobs = [(int(s), str(folder / f"{name}-healthy-{i:02d}.mcap"), proto) for i, s in enumerate(seeds)]
+    sys.stderr.write(f"apugw evaluate: {n} healthy cycles of {proto.apu_type} for the calibration\n")
+    if n_jobs == 1:
+        paths = [_write_healthy_log(j) for j in jobs]
+    else:
+        with ProcessPoolExecutor(max_workers=n_jobs) as ex:
+            paths = list(ex.map(_write_healthy_log, jobs))
+    cal = calibrate_type(paths, load_config(), progress=lambda t: sys.stderr.write(f"apugw calibrate: {t}\n"))
+    out = folder / f"{name}.toml"
+    out.write_text(type_toml(cal))
+    sys.stderr.write(f"apugw evaluate: calibrated on {n} cycles -> {out} (held-out false alarms "
+                     f"{cal.held_out_alarms} in {cal.held_out_hours:.2f} h)\n")
+    return load_config(out)
+
+
+def unit_histories(results: list[dict], units: int):
+    """Each unit's UnitHistory from its history cycles' results: those in which no fault was raised."""
+    from gateway.diagnosis.reference import CycleReference, UnitHistory
+    hist = {u: UnitHistory(f"unit{u}") for u in range(units)}
+    for r in sorted(results, key=lambda r: -r["spec"]["index"]):
+        if not r["raised"] and r["reference_record"] is not None:
+            hist[r["spec"]["unit"]].cycles.append(CycleReference.from_dict(r["reference_record"]))
+    return hist
 
 
 class EvaluateCommand:
@@ -85,13 +154,26 @@ examples:
         parser.add_argument("--duration", type=float, default=150.0, help="cycle length in s (default 150)")
         parser.add_argument("--via-bus", action="store_true",
                             help="also pass every frame through a python-can virtual bus (slower; same result)")
+        parser.add_argument("--units", type=int, default=30,
+                            help="APUs the test cycles belong to, each with its healthy history (default 30; "
+                                 "0: every cycle a new unit without history)")
+        parser.add_argument("--history", type=int, default=3,
+                            help="healthy history cycles per unit before its test cycles (default 3)")
+        parser.add_argument("--phases", default=",".join(ONSET_PHASES),
+                            help=f"onset phases of the faulty cycles (default {','.join(ONSET_PHASES)})")
+        parser.add_argument("--apu-type", default="apu131",
+                            help="the simulated APU type (sim/types/NAME.toml or a path; default apu131)")
+        parser.add_argument("--calibrate", type=int, metavar="N", default=0,
+                            help="first calibrate the gateway on N healthy cycles of the type (seeds apart from the "
+                                 "test seeds) with `apugw calibrate`, then evaluate with the type file it wrote")
         parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
         parser.add_argument("--out", default="out/evaluate", help="report folder (default out/evaluate)")
         parser.add_argument("--json", help="also write results.json here")
         parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
     def run(self, args) -> int:
-        from sim.experiment import Protocol, draw_cycles
+        from sim.experiment import Protocol, draw_cycles, draw_history
+        from sim.plant import load_apu_type
 
         _db, _dbc, cfg = load_inputs(args)
         for name, v, lo, hi in (("--beta", args.beta, 0.0, 1.0), ("--mismatch", args.mismatch, 0.0, 0.5),
@@ -101,9 +183,19 @@ examples:
                 raise UsageError(f"{name} {v} is outside [{lo}, {hi}]")
         if args.cycles < 1 or args.jobs < 1:
             raise UsageError("--cycles and --jobs must be at least 1")
+        phases = tuple(x.strip() for x in args.phases.split(",") if x.strip())
+        bad = [x for x in phases if x not in ONSET_PHASES]
+        if bad or not phases:
+            raise UsageError(f"--phases {args.phases}: use some of {', '.join(ONSET_PHASES)}")
+        if args.units < 0 or args.history < 0 or args.calibrate < 0:
+            raise UsageError("--units, --history and --calibrate must be >= 0")
+        load_apu_type(args.apu_type)                            # a clear error for an unknown type
         proto = Protocol(cycles=args.cycles, faulty=args.faulty, seed=args.seed, beta=args.beta,
                          mismatch=args.mismatch, noise_scale=args.noise_scale, drop_rate=args.drop_rate,
-                         jitter_ms=args.jitter_ms, duration_s=args.duration, via_bus=args.via_bus)
+                         jitter_ms=args.jitter_ms, duration_s=args.duration, via_bus=args.via_bus,
+                         units=args.units, history=args.history, apu_type=args.apu_type, phases=phases)
+        if args.calibrate:
+            cfg = calibrate_first(proto, args.calibrate, Path(args.out) / "calibration", args.jobs)
         try:
             specs = draw_cycles(proto)
         except ValueError as exc:
@@ -115,12 +207,20 @@ examples:
         first_f = next((s.index for s in specs if s.fault not in (None, "hung_start")), None)
         if not args.no_figures:
             want |= {i for i in (first_h, first_f) if i is not None}
-        results = []
-        jobs = [(s, s.index in want) for s in specs]
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
+        history_results: list[dict] = []
+        if proto.units > 0 and proto.history > 0:
+            hist_specs = draw_history(proto)
+            _run_jobs([(h, False, None) for h in hist_specs], cfg, proto, args.jobs, history_results.append,
+                      "history")
+            sys.stderr.write("\n")
+        histories = unit_histories(history_results, proto.units) if proto.units > 0 else {}
+        results = []
+        jobs = [(s, s.index in want, histories.get(s.unit)) for s in specs]
+        jobs.sort(key=lambda j: not j[1])
         onsets = {s.index: None for s in specs}
-        trace_figures: list[str] | None = None if not args.no_figures else []
+        trace_figures: list[str] | None = [] if args.no_figures else None
         traces: dict = {}
 
         def collect(r: dict) -> None:
@@ -129,32 +229,13 @@ examples:
                 traces[r["spec"]["index"]] = r["traces"]
             onsets[r["spec"]["index"]] = r["labels"].get("onset_s")
 
-        if args.jobs == 1:
-            _use(cfg, proto)
-            old = _cycles_gc()
-            try:
-                for k, j in enumerate(jobs):
-                    collect(_work(j))
-                    _progress(k + 1, len(jobs), wall0)
-            finally:                       # this process goes on (a test, a notebook): as it was
-                gc.unfreeze()
-                gc.set_threshold(*old)
-        else:
-            # the trace cycles first, so that Figures 1 and 2 (matplotlib's import and two plots,
-            # about a second) are drawn by this process while the last cycles still run on fewer
-            # workers than cores, instead of after them
-            jobs.sort(key=lambda j: not j[1])
-            with ProcessPoolExecutor(max_workers=args.jobs, initializer=_init, initargs=(cfg, proto)) as ex:
-                futs = [ex.submit(_work, j) for j in jobs]
-                for k, f in enumerate(as_completed(futs)):
-                    collect(f.result())
-                    _progress(k + 1, len(jobs), wall0)
-                    running = len(futs) - (k + 1)
-                    if trace_figures is None and running < args.jobs and len(traces) == len(want):
-                        trace_figures = write_trace_figures(out, traces, first_h, first_f, onsets, proto.beta)
+        _run_jobs(jobs, cfg, proto, args.jobs, collect, "cycles")
         sys.stderr.write("\n")
         results.sort(key=lambda r: r["spec"]["index"])
         report = aggregate(results, proto, cfg, 0.0)
+        report["history"] = {"cycles": len(history_results),
+                             "kept": sum(len(h.cycles) for h in histories.values()),
+                             "false_alarm_cycles": sum(1 for r in history_results if r["raised"])}
         if trace_figures is None:
             trace_figures = write_trace_figures(out, traces, first_h, first_f, onsets, proto.beta)
         figures = trace_figures + ([] if args.no_figures else [write_roc_figure(out, report)])
@@ -174,10 +255,10 @@ examples:
         return 0
 
 
-def _progress(done: int, total: int, wall0: float) -> None:
+def _progress(done: int, total: int, wall0: float, label: str = "cycles") -> None:
     el = time.perf_counter() - wall0
     bar = "#" * int(30 * done / total)
-    sys.stderr.write(f"\r  cycles [{bar:30s}] {done}/{total}  {el:5.1f} s")
+    sys.stderr.write(f"\r  {label:8s} [{bar:30s}] {done}/{total}  {el:5.1f} s")
     sys.stderr.flush()
 
 
@@ -215,7 +296,15 @@ def aggregate(results: list[dict], proto, cfg, wall: float) -> dict:
             "detection_delay_s", "false_alarms_per_hour", "roc_paper_range", "isolation_confusion", "roc")
     report = {k: main[k] for k in keys}
     report["rmse"] = rmse
+    phases = list(getattr(proto, "phases", ())) or sorted({r["spec"].get("phase") for r in results} - {None})
+    groups = {ph: [CycleOutcome(**r["outcomes"]["method"]) for r in results
+                   if r["spec"]["fault"] and r["spec"].get("phase") == ph] for ph in phases}
+    report["by_onset_phase"] = by_group(groups, proto.beta, labels)
     report["baselines"] = {m: {k: v[k] for k in keys} for m, v in per.items()}
+    for m, v in report["baselines"].items():
+        v["by_onset_phase"] = by_group({ph: [CycleOutcome(**r["outcomes"][m]) for r in results
+                                             if r["spec"]["fault"] and r["spec"].get("phase") == ph]
+                                        for ph in phases}, None, labels)
     report["frames"] = {"decoded": sum(r["frames"]["decoded"] for r in results),
                         "errors": sum(r["frames"]["errors"] for r in results),
                         "sent": sum(r["frames"]["sent"] for r in results)}
@@ -223,6 +312,7 @@ def aggregate(results: list[dict], proto, cfg, wall: float) -> dict:
                               faulty_per_type={f: sum(1 for r in results if r["spec"]["fault"] == f) for f in FAULTS})
     report["fault_ranges"] = _fault_ranges(results)
     report["cycles"] = [{"index": r["spec"]["index"], "seed": r["spec"]["seed"], "fault": r["spec"]["fault"] or "healthy",
+                         "unit": r["spec"].get("unit"), "phase": r["spec"].get("phase"),
                          "onset_s": r["labels"].get("onset_s"), "magnitude": r["labels"].get("magnitude"),
                          "score": r["outcomes"]["method"]["score"],
                          "detected_t": r["outcomes"]["method"]["detected_t"],
@@ -286,7 +376,9 @@ def render_markdown(r: dict) -> str:
     L.append(f"Protocol: {p['cycles']} cycles ({p['faulty']} faulty, {p['cycles'] - p['faulty']} healthy) of "
              f"{p['duration_s']:.0f} s, seed {p['seed']}, beta {p['beta']}, unit-to-unit spread {p['mismatch']}, "
              f"noise scale {p['noise_scale']}, frame loss {p['drop_rate']}, jitter {p['jitter_ms']} ms"
-             f"{', frames through a python-can virtual bus' if p.get('via_bus') else ''}. "
+             f"{', frames through a python-can virtual bus' if p.get('via_bus') else ''}; APU type {p.get('apu_type')}, "
+             f"{p.get('units')} units with {p.get('history')} healthy history cycles each "
+             f"({r.get('history', {}).get('kept', 0)} kept; 0 units: a new unit per cycle). "
              f"Faulty cycles per type: " + ", ".join(f"{k} {v}" for k, v in p["faulty_per_type"].items()) + ".")
     L.append(f"Every cycle's frames were DBC-encoded by the bench ECU and decoded by the gateway: "
              f"{r['frames']['decoded']:,} frames decoded, {r['frames']['errors']:,} frame errors "
@@ -326,6 +418,29 @@ def render_markdown(r: dict) -> str:
     pc = PAPER["confusion"]
     L.append(f"| paper (EKF + eq. 10) | {pc['tp']} | {pc['fp']} | {pc['fn']} | {pc['tn']} | 95.83 % | 95.00 % | "
              f"96.25 % | 92.70 % | 97.50 % | 0.956 | n/a | n/a | n/a |")
+    if r.get("by_onset_phase"):
+        L.append("\n## Detection by onset phase (faulty cycles)\n")
+        L.append("Onset phases: poweron = already there when the APU is started; start = begun in the start; "
+                 "run = in running and load steps; cooldown = in the cool-down.\n")
+        L.append("| method | " + " | ".join(f"{ph}: cycles / sensitivity / isolation / delay (s)"
+                                            for ph in r["by_onset_phase"]) + " |")
+        L.append("|---|" + "---|" * len(r["by_onset_phase"]))
+
+        def prow(name, bp):
+            cells = []
+            for ph in r["by_onset_phase"]:
+                v = bp.get(ph)
+                if not v:
+                    cells.append("n/a")
+                    continue
+                dm = v["detection_delay_s_median"]
+                dm_s = "n/a" if dm is None or (isinstance(dm, float) and math.isnan(dm)) else f"{dm:.1f}"
+                cells.append(f"{v['cycles']} / {_pct(v['sensitivity'])} / {_pct(v['isolation_accuracy'])} / {dm_s}")
+            return f"| {name} | " + " | ".join(cells) + " |"
+
+        L.append(prow("**this gateway**", r["by_onset_phase"]))
+        for name, m in r["baselines"].items():
+            L.append(prow(name, m.get("by_onset_phase", {})))
     L.append("\n## ROC over the paper's beta range (this gateway)\n")
     L.append("| beta | TPR | FPR |")
     L.append("|---|---|---|")

@@ -1,0 +1,337 @@
+"""References a fault cannot hide in: the type's healthy health parameters, narrowed by the unit's history.
+
+The within-run signature (signature.py) measures the health estimates theta against a reference learned
+in the run under test, so a fault that is there at power-on, or that begins before that reference settles
+(in the start), is learned as normal. This module measures the same theta (the six health parameters and
+the delivered fuel flow, SIGNATURE_NAMES order) against a reference from outside the run::
+
+    theta_type(regime)    the type's healthy theta, calibrated on healthy logs of the type (never of the
+                          unit under test; `apugw calibrate` writes it as the table [reference]):
+        start   the mean over healthy starts at the time tau since the start began, interpolated
+                between bins of start_bin_s (a bin no healthy start reached has no reference)
+        steady  phi^T C,  phi = [1, L/100, B/100, (T_oil - 60)/10, (T_in - 288.15)/10, (p_amb - 101.325)/10]
+                (generator load L kW, bleed B %, oil temperature degC), outside operating-point holds
+    delta_unit            the unit's own steady offset, from its healthy cycles (UnitHistory; 0 for a
+                          new unit), shrunk towards the type:
+        delta = n s_u^2 / (n s_u^2 + s_c^2) mean_i d_i,   var = s_u^2 s_c^2 / (n s_u^2 + s_c^2)
+                (d_i the mean steady deviation of healthy cycle i, s_u the type's unit-to-unit spread,
+                s_c the scatter of one cycle's mean)
+    dev_k = dev_(k-1) + (theta_k - theta_type - delta_unit - dev_(k-1)) (1 - exp(-dt / ema_s))
+    sigma^2 = s_u^2 (1 + h) + s_w^2          a new unit (h: the ambient's leverage, TypeReference.leverage)
+    sigma^2 = var + s_c^2 + s_w^2           a known unit (this cycle's own mean scatters by s_c about the unit's;
+                                            s_c from the unit's own cycles where it has several, UnitHistory)
+    (s_w the within-cycle scatter of dev; in the start: the spread of dev between healthy starts)
+
+All in signature units (divided by [signature] scale). accel_deficit is not in this test: its reference
+is already absolute (0, the healthy start curve) in the within-run signature.
+
+The evidence of a unit's offset is one draw per cycle, not one per step, so it is not accumulated over
+time as the within-run signature's is. The absolute log-likelihood of the current deviation,
+
+    l_i = log p(dev_k | F_i),   F_i's mixture: the classifier's fault directions u_c with magnitude
+          m_c ~ N(mu_c, s_c^2) along them, plus the healthy covariance D = diag(sigma^2):
+          p(dev | c) = N(dev; mu_c u_c, D + s_c^2 u_c u_c^T)
+
+is combined with the within-run posterior statically (gateway.diagnosis.diagnoser)::
+
+    pi_k(F_i) ∝ max(pi_rel_k(F_i), p_0) exp(w l_i)
+
+(p_0 = prior_fault: the probability that a unit arrives with F_i, which the within-run posterior, sinking to
+its HMM's per-step onset floor, does not carry). The fault magnitudes' spread here is at least the magnitude
+itself: a fault found at power-on may have grown to any size. Where no reference applies (an operating-point hold or the settling after the start, shutdown, a start
+bin that no healthy start reached) the last l is held: a fault does not vanish when it cannot be measured.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gateway.diagnosis.signature import I_ACCEL, SIGNATURE_NAMES, START_MODES, STEADY_MODES
+from gateway.estimation.model import P_STD, T_STD
+
+N_SIG = len(SIGNATURE_NAMES)
+
+
+OIL_TEMP_REF_C = 60.0
+
+
+def operating_point(load_kw: float, bleed_pct: float, oil_temp_c: float, inlet_k: float, p_amb_kpa: float
+                    ) -> list[float]:
+    """phi = [1, L/100, B/100, (T_oil - 60)/10, (T_in - 288.15)/10, (p_amb - 101.325)/10]: the steady
+    reference's regressors (the oil temperature sets the oil's viscosity, hence its pressure; it varies
+    within a cycle, so its slope is learned apart from the unit)."""
+    return [1.0, load_kw / 100.0, bleed_pct / 100.0, (oil_temp_c - OIL_TEMP_REF_C) / 10.0,
+            (inlet_k - T_STD) / 10.0, (p_amb_kpa - P_STD) / 10.0]
+
+
+N_PHI = 6
+WITHIN = slice(1, 4)     # the regressors that vary within a cycle (load, bleed, oil temperature)
+AMBIENT = slice(4, 6)    # those that do not (one point per cycle, confounded with the unit there)
+
+
+@dataclass(frozen=True)
+class TypeReference:
+    """The type's healthy theta by regime, in signature units (the table [reference])."""
+
+    steady_coef: np.ndarray       # (N_PHI, N_SIG): theta_type = phi @ steady_coef
+    sigma_unit: np.ndarray        # (N_SIG,) unit-to-unit spread of a cycle's mean steady deviation
+    sigma_within: np.ndarray      # (N_SIG,) scatter of the smoothed deviation within a cycle
+    sigma_cycle: np.ndarray       # (N_SIG,) scatter of one cycle's mean deviation (a unit's cycle to cycle)
+    start_bin_s: float
+    start_mean: np.ndarray        # (n_bins, N_SIG) mean theta at bin centres (tau = (k + 1/2) bin_s)
+    start_sigma: np.ndarray       # (n_bins, N_SIG) spread of theta between healthy starts there
+    ema_s: float
+    calibrated: bool              # False: no [reference] fitted, the test is off
+    ambient_leverage: np.ndarray  # (3, 3) (X^T X)^-1 of the calibration logs' [1, dT, dp] design
+
+    @classmethod
+    def from_config(cls, rc: dict) -> "TypeReference":
+        coef = np.asarray(rc["steady_coef"], float).reshape(N_PHI, N_SIG)
+        start_mean = np.asarray(rc["start_mean"], float).reshape(-1, N_SIG)
+        start_sigma = np.asarray(rc["start_sigma"], float).reshape(-1, N_SIG)
+        if start_mean.shape != start_sigma.shape:
+            from gateway.errors import UsageError
+            raise UsageError(f"[reference] start_mean has {len(start_mean)} bins, start_sigma {len(start_sigma)}")
+        return cls(coef, np.asarray(rc["sigma_unit"], float), np.asarray(rc["sigma_within"], float),
+                   np.asarray(rc["sigma_cycle"], float), float(rc["start_bin_s"]), start_mean, start_sigma,
+                   float(rc["ema_s"]), bool(rc["calibrated"]), np.asarray(rc["ambient_leverage"], float).reshape(3, 3))
+
+    def leverage(self, phi: list[float]) -> float:
+        """x^T (X^T X)^-1 x, x = [1, dT/10, dp/10]: how far this ambient is from the calibration logs'."""
+        x = np.array([1.0, phi[4], phi[5]])
+        return float(x @ self.ambient_leverage @ x)
+
+    def steady(self, phi: list[float]) -> np.ndarray:
+        """theta_type at an operating point (signature units)."""
+        return np.asarray(phi) @ self.steady_coef
+
+    def start(self, tau: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(mean, spread) of a healthy start's theta at tau s after the start began, linear between bin
+        centres; None past the last bin (no healthy start was still starting there)."""
+        n = len(self.start_mean)
+        pos = tau / self.start_bin_s - 0.5
+        if n == 0 or tau < 0.0 or pos > n - 1:
+            return None
+        k = min(max(int(math.floor(pos)), 0), n - 1)
+        if pos <= 0.0 or k == n - 1:
+            return self.start_mean[k], self.start_sigma[k]
+        f = pos - k
+        return ((1 - f) * self.start_mean[k] + f * self.start_mean[k + 1],
+                (1 - f) * self.start_sigma[k] + f * self.start_sigma[k + 1])
+
+
+@dataclass(frozen=True)
+class CycleReference:
+    """What one healthy cycle tells of its unit: the means of theta and phi over its settled steady
+    samples (d_i = theta_mean - phi_mean^T C for any calibration C: the steady reference is linear)."""
+
+    theta_mean: tuple[float, ...]
+    phi_mean: tuple[float, ...]
+    samples: int
+
+    def deviation(self, ref: TypeReference) -> np.ndarray:
+        return np.asarray(self.theta_mean) - ref.steady(list(self.phi_mean))
+
+    def as_dict(self) -> dict:
+        return {"theta_mean": list(self.theta_mean), "phi_mean": list(self.phi_mean), "samples": self.samples}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CycleReference":
+        return cls(tuple(float(v) for v in d["theta_mean"]), tuple(float(v) for v in d["phi_mean"]),
+                   int(d["samples"]))
+
+
+@dataclass
+class UnitHistory:
+    """A unit's healthy cycles (CycleReference each), oldest first."""
+
+    unit: str = ""
+    cycles: list[CycleReference] = field(default_factory=list)
+
+    def offset(self, ref: TypeReference, prior_dof: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(delta_unit, var_unit, s_c^2) as in the module docstring; (0, s_u^2, s_c^2) with no history.
+
+        The cycle scatter s_c^2 of this unit: its own cycles' scatter where it has several, with the type's
+        s_c^2 as a prior of prior_dof degrees of freedom (a unit whose offset moves with the ambient more
+        than the type's calibration could see shows it in its own history):
+            s_c^2 = (nu0 s_c0^2 + sum_i (d_i - mean d)^2) / (nu0 + n - 1), bounded below by s_c0^2 / 4."""
+        su2 = ref.sigma_unit ** 2
+        sc2 = ref.sigma_cycle ** 2
+        n = len(self.cycles)
+        if n == 0:
+            return np.zeros(N_SIG), su2, sc2
+        d = np.array([c.deviation(ref) for c in self.cycles])
+        mean = d.mean(axis=0)
+        ss = ((d - mean) ** 2).sum(axis=0)
+        sc2 = np.maximum((prior_dof * sc2 + ss) / (prior_dof + n - 1), sc2 / 4.0)
+        gain = n * su2 / (n * su2 + sc2)
+        return gain * mean, su2 * sc2 / (n * su2 + sc2), sc2
+
+
+def fault_directions(cc: dict, d: int = N_SIG) -> list[tuple[str, np.ndarray, float, float, float]]:
+    """(hypothesis, unit direction u, magnitude mu, spread s, weight) of every fault mixture component,
+    from [classifier]: the one catalogue of signature directions (the within-run classifier's too)."""
+    idx = {s: i for i, s in enumerate(SIGNATURE_NAMES)}
+
+    def unit(**kw):
+        v = np.zeros(d)
+        for k, val in kw.items():
+            v[idx[k]] = val
+        return v / np.linalg.norm(v)
+
+    from gateway.contract import FAULTS
+    mags = dict(zip(FAULTS, (float(v) for v in cc["fault_magnitude"])))
+    spreads = dict(zip(FAULTS, (float(v) for v in cc["fault_spread"])))
+    ce = float(cc.get("overtemp_fuel_coupling", 0.0))
+    c = float(cc["fuel_egt_coupling"])
+    cs = float(cc["fuel_sensor_egt_coupling"])
+    cf = float(cc.get("fuel_sensor_fuel_coupling", 0.0))
+    sensor = []
+    for sign in (1.0, -1.0):
+        sensor += [unit(speed_offset=sign), unit(egt_offset=sign), unit(oil_offset=sign),
+                   unit(fuel_metering=sign, egt_offset=sign * cs, fuel_excess=sign * cf), unit(vib_excess=sign)]
+    dirs = {
+        "egt_overtemp": [unit(egt_offset=1.0, fuel_excess=ce)],
+        "hung_start": [unit(accel_deficit=1.0)],
+        "oil_pressure_drop": [unit(oil_offset=-1.0)],
+        "fuel_flow_anomaly": [unit(fuel_metering=1.0, egt_offset=c), unit(fuel_metering=-1.0, egt_offset=-c)],
+        "high_vibration": [unit(vib_excess=1.0)],
+        "sensor_fault": sensor,
+    }
+    return [(h, u, mags[h], spreads[h], 1.0 / len(us)) for h, us in dirs.items() for u in us]
+
+
+class AbsoluteLikelihood:
+    """l_i = log p(dev | F_i) with a per-step diagonal healthy covariance (module docstring).
+
+    With D^-1 = diag(lam) (lam = 0 leaves a component out) and r = dev - mu u, Sherman-Morrison gives
+        (D + s^2 u u^T)^-1 = D^-1 - s^2 D^-1 u u^T D^-1 / (1 + s^2 u^T D^-1 u)
+        log|D + s^2 u u^T| = log|D| + log(1 + s^2 u^T D^-1 u)
+    and log|D| is the same for every hypothesis, so it is left out (the posterior is normalised).
+    """
+
+    def __init__(self, hypotheses: tuple[str, ...], cc: dict):
+        comps = fault_directions(cc)
+        self.n_hyp = len(hypotheses)
+        h_index = {h: i for i, h in enumerate(hypotheses)}
+        self.owner = np.array([h_index[h] for h, *_ in comps])
+        self.U = np.array([u for _, u, *_ in comps])                 # (C, d)
+        self.mu = np.array([m for _, _, m, _, _ in comps])
+        # a unit that arrives with a fault has no typical magnitude: at least the magnitude's own size as spread
+        self.s2 = np.array([max(s, m) ** 2 for _, _, m, s, _ in comps])
+        self.logw = np.log(np.array([w for *_, w in comps]))
+        self.inflation = float(cc["unknown_inflation"])
+        self.i_unknown = h_index["unknown"]
+
+    def loglik(self, dev: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        """(n_hyp,) log-likelihoods up to a common constant; healthy is hypothesis 0."""
+        R = dev[None, :] - self.mu[:, None] * self.U                # (C, d): r_c
+        A = R * lam                                                  # D^-1 r_c
+        g = (self.U * self.U) @ lam                                  # u_c^T D^-1 u_c
+        ua = np.einsum("cd,cd->c", self.U, A)                        # u_c^T D^-1 r_c
+        q = np.einsum("cd,cd->c", R, A) - self.s2 * ua * ua / (1.0 + self.s2 * g)
+        comp = self.logw - 0.5 * q - 0.5 * np.log1p(self.s2 * g)
+        out = np.full(self.n_hyp, -np.inf)
+        for h in np.unique(self.owner):
+            c = comp[self.owner == h]
+            m = c.max()
+            out[h] = m + math.log(np.exp(c - m).sum())
+        q0 = float(dev @ (lam * dev))
+        out[0] = -0.5 * q0
+        k = int(np.count_nonzero(lam))
+        out[self.i_unknown] = -0.5 * q0 / self.inflation - 0.5 * k * math.log(self.inflation)
+        return out
+
+
+class AbsoluteTest:
+    """Per step: the deviation from the type's (and unit's) reference and its log-likelihoods."""
+
+    def __init__(self, ref: TypeReference, likelihood: AbsoluteLikelihood, history: UnitHistory | None = None,
+                 weight: float = 1.0):
+        self.ref = ref
+        self.lik = likelihood
+        self.weight = float(weight)
+        self.history = history or UnitHistory()
+        self.delta_unit, self.var_unit, self.cycle_var = self.history.offset(ref)
+        self._lev_phi: tuple | None = None
+        self._steady_sigma2 = ref.sigma_within ** 2
+        self.mask = np.ones(N_SIG)
+        self.mask[I_ACCEL] = 0.0
+        self.dev: np.ndarray | None = None
+        self.regime = "none"
+        self.loglik = np.zeros(likelihood.n_hyp)
+        self._sum_theta = np.zeros(N_SIG)            # sums over settled steady samples (the cycle's record)
+        self._sum_phi = np.zeros(N_PHI)
+        self._n_steady = 0
+
+    def step(self, t_dt: float, theta: np.ndarray, mode: float, tau_start: float, u: list, oil_temp_c: float,
+             steady_ok: bool) -> np.ndarray:
+        """The held or new log-likelihoods (n_hyp,), already weighted (w l). theta in signature units."""
+        regime, expected, sigma2 = "none", None, None
+        if mode in STEADY_MODES and steady_ok:
+            phi = operating_point(u[3], u[4], oil_temp_c, u[6], u[7])
+            self._sum_theta += theta                    # the cycle's record (a history needs no calibration)
+            self._sum_phi += phi
+            self._n_steady += 1
+            if not self.ref.calibrated:
+                return self.loglik
+            regime = "steady"
+            raw = theta - self.ref.steady(phi)
+            expected, sigma2 = self.delta_unit, self._steady_sigma(phi)
+        elif mode in START_MODES and tau_start >= 0.0 and self.ref.calibrated:
+            got = self.ref.start(tau_start)
+            if got is not None:
+                regime = "start"
+                mean, spread = got
+                raw = theta - mean
+                expected, sigma2 = np.zeros(N_SIG), spread ** 2      # the spread between starts, smoothed
+        if regime == "none":
+            return self.loglik                          # held: no reference applies here
+        x = raw - expected
+        if regime != self.regime or self.dev is None:
+            self.dev = x                                # a new regime: its own smoothing from here
+        else:
+            g = 1.0 - math.exp(-t_dt / self.ref.ema_s) if t_dt > 0.0 else 0.0
+            self.dev = self.dev + (x - self.dev) * g
+        self.regime = regime
+        lam = self.mask / np.maximum(sigma2, 1e-12)
+        ll = self.lik.loglik(self.dev, lam)
+        self.loglik = self.weight * (ll - ll.max())
+        return self.loglik
+
+    def _steady_sigma(self, phi: list[float]) -> np.ndarray:
+        """The healthy variance of dev (module docstring): a new unit's spread grows away from the
+        calibration's ambient; a known unit's is its offset's uncertainty and one cycle's scatter."""
+        amb = (phi[4], phi[5])
+        if amb != self._lev_phi:
+            self._lev_phi = amb
+            if self.history.cycles:
+                var = self.var_unit + self.cycle_var
+            else:
+                var = self.var_unit * (1.0 + self.ref.leverage(phi))
+            self._steady_sigma2 = var + self.ref.sigma_within ** 2
+        return self._steady_sigma2
+
+    def cycle_record(self, min_samples: int = 500) -> CycleReference | None:
+        """This cycle's record for the unit's history, or None with too little steady running (10 s)."""
+        n = self._n_steady
+        if n < min_samples:
+            return None
+        return CycleReference(tuple((self._sum_theta / n).tolist()), tuple((self._sum_phi / n).tolist()), n)
+
+
+def fuse(posterior_rel: list[float], abs_loglik: np.ndarray, prior_fault: float) -> list[float]:
+    """pi ∝ max(pi_rel, prior) exp(w l): the within-run posterior, each fault at least as probable as a unit
+    arriving with it (prior_fault; the within-run posterior alone sinks to the HMM's per-step onset floor),
+    times the absolute likelihood, normalised."""
+    p = [a * math.exp(b) for a, b in zip(posterior_rel[:1] + [max(v, prior_fault) for v in posterior_rel[1:]],
+                                            abs_loglik.tolist())]
+    tot = sum(p)
+    return [v / tot for v in p] if tot > 0.0 else list(posterior_rel)
+
+
+__all__ = ["TypeReference", "CycleReference", "UnitHistory", "AbsoluteLikelihood", "AbsoluteTest", "fault_directions",
+           "operating_point", "fuse", "N_PHI"]
