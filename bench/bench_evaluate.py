@@ -30,9 +30,10 @@ from bench.figure import Figure  # noqa: E402 (after the path is set)
 
 
 def _sim_only(spec_proto):
-    from sim.scenario import ScenarioRun, random_scenario
+    from sim.experiment import cycle_scenario
+    from sim.scenario import ScenarioRun
     spec, p = spec_proto
-    sc = random_scenario(spec.seed, fault=spec.fault, duration_s=p.duration_s, mismatch=p.mismatch)
+    sc = cycle_scenario(spec, p)
     n = 0
     for kind, _item in ScenarioRun(sc):
         n += kind == "frame"
@@ -41,7 +42,7 @@ def _sim_only(spec_proto):
 
 def run(quick: bool = False) -> list:
     from gateway.cli import main
-    from sim.experiment import Protocol, draw_cycles
+    from sim.experiment import Protocol, draw_cycles, draw_history
     cycles, faulty = (12, 6) if quick else (120, 40)
     jobs = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as d:
@@ -55,7 +56,7 @@ def run(quick: bool = False) -> list:
     if rc != 0:
         raise RuntimeError(f"apugw evaluate exited {rc}")
     p = Protocol(cycles=cycles, faulty=faulty)
-    specs = draw_cycles(p)
+    specs = draw_history(p) + draw_cycles(p)      # the units' healthy history cycles run first, as evaluate does
     c0 = _children_cpu()
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs) as ex:
@@ -64,8 +65,8 @@ def run(quick: bool = False) -> list:
     sim_cpu = _children_cpu() - c0
     name = "evaluate_wall_s" if not quick else f"evaluate_wall_s_{cycles}_cycles"
     return [Figure(name, wall, "evaluate_sim_only_s" if not quick else f"evaluate_sim_only_s_{cycles}_cycles",
-                   sim_wall, f"{cycles} cycles, {frames:,} frames, {jobs} processes; target <= 60 s for 120"),
-            Figure("evaluate_cpu_per_cycle_s", cpu / cycles, "evaluate_sim_only_cpu_per_cycle_s", sim_cpu / cycles,
+                   sim_wall, f"{cycles} test cycles + {len(specs) - cycles} history cycles, {frames:,} frames, {jobs} processes"),
+            Figure("evaluate_cpu_per_cycle_s", cpu / len(specs), "evaluate_sim_only_cpu_per_cycle_s", sim_cpu / len(specs),
                    "worker processes' user + system CPU per 150-s cycle")]
 
 

@@ -22,6 +22,7 @@ def runs(tmp_path_factory):
         d = tmp_path_factory.mktemp(f"eval{seed}")
         rc = main(["evaluate", "--cycles", str(CYCLES), "--faulty", str(FAULTY), "--seed", str(seed),
                    "--duration", str(DURATION), "--mismatch", "0.03", "--drop-rate", str(DROP), "--jitter-ms", "3",
+                   "--units", "4", "--history", "1",
                    "--jobs", "2", "--out", str(d), "--json", str(d / "copy.json")])
         assert rc == 0
         out[seed] = (d, json.loads((d / "results.json").read_text()))
@@ -46,6 +47,14 @@ def test_json_has_every_named_field_and_the_files_exist(runs):
         for f in ("figure1_rotor_speed_start.png", "figure2_posterior.png", "figure3_roc.png"):
             assert (d / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert json.loads((d / "copy.json").read_text())["accuracy"] == r["accuracy"]
+        # faults in every onset phase, each phase's figures, and the units' healthy history
+        phases = r["by_onset_phase"]
+        assert sum(v["cycles"] for v in phases.values()) == FAULTY
+        for v in phases.values():
+            assert set(v) == {"cycles", "sensitivity", "isolation_accuracy", "detection_delay_s_median"}
+        assert {c["phase"] for c in r["cycles"] if c["fault"] != "healthy"} <= {"poweron", "start", "run", "cooldown"}
+        assert r["history"]["cycles"] == 4 and r["history"]["kept"] + r["history"]["false_alarm_cycles"] == 4
+        assert "Detection by onset phase" in (d / "report.md").read_text()
 
 
 def test_the_can_path_was_taken(runs):

@@ -1,0 +1,58 @@
+"""`apugw calibrate`: a type file from healthy logs, refusals with exit 2, warnings, a loadable --config."""
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from gateway.cli import main
+from gateway.config import load_config
+from sim.commands.sim import _record_mcap
+from sim.scenario import Scenario, ScenarioRun
+
+
+def write_log(path: Path, **kw) -> str:
+    assert _record_mcap(ScenarioRun(Scenario(**kw)), path, None) is not None
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cal")
+    return [write_log(d / f"h{s}.mcap", duration_s=90, seed=s) for s in (901, 902, 903, 904)]
+
+
+@pytest.mark.slow
+def test_calibrate_writes_a_type_file_that_loads_as_a_config(logs, tmp_path, capsys):
+    out = tmp_path / "type.toml"
+    assert main(["calibrate", *logs, "-o", str(out), "--hold-out", "0"]) == 0
+    err = capsys.readouterr().err
+    assert "no held-out check" in err                    # said, not silent
+    assert "unit-to-unit spread" in err                  # the fit quality per component is printed
+    t = tomllib.loads(out.read_text())
+    assert set(t) == {"model", "ekf", "classifier", "reference"}
+    assert t["reference"]["calibrated"] is True
+    assert 49000 < t["model"]["n_ref"] < 52000           # the rated speed is fitted (the bench type: 50,500)
+    cfg = load_config(out)
+    assert cfg["reference"]["sigma_unit"] == t["reference"]["sigma_unit"]
+    assert len(cfg["reference"]["start_mean"]) >= 5
+    # the type file is a --config for replay
+    assert main(["replay", logs[0], "--config", str(out)]) == 0
+
+
+def test_calibrate_refuses_too_few_logs(logs, capsys):
+    assert main(["calibrate", *logs[:2]]) == 2
+    assert "at least 3" in capsys.readouterr().err
+
+
+def test_calibrate_refuses_a_log_without_steady_running(logs, tmp_path, capsys):
+    short = write_log(tmp_path / "short.mcap", duration_s=20, seed=905)
+    assert main(["calibrate", *logs[:3], short]) == 2
+    err = capsys.readouterr().err
+    assert "short.mcap" in err and "steady running" in err
+
+
+def test_calibrate_refuses_a_missing_file_and_a_bad_hold_out(logs, tmp_path, capsys):
+    assert main(["calibrate", *logs[:3], str(tmp_path / "nope.mcap")]) == 2
+    assert "nope.mcap: no such file" in capsys.readouterr().err
+    assert main(["calibrate", *logs[:3], "--hold-out", "-1"]) == 2

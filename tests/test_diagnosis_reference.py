@@ -1,0 +1,165 @@
+"""The reference from outside the run (gateway/diagnosis/reference.py): faults at power-on, in the start,
+and carried over from a unit's previous cycle are found; its likelihood equals the dense Gaussian mixture.
+
+The first three fail on the diagnosis that learned its reference in the run under test only (issue 16).
+"""
+
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from gateway.config import load_config
+from gateway.contract import HYPOTHESES, load_database
+from gateway.diagnosis.reference import (AbsoluteLikelihood, CycleReference, TypeReference, UnitHistory,
+                                         fault_directions, fuse)
+from gateway.pipeline import CollectingSink, Pipeline
+from gateway.trend.unit_reference import UnitReferenceStore, load_history, remember_cycle
+from sim.degrade import unit_type_file
+from sim.faults import ONSET_PHASES, RAMP_RANGES, onset_in_phase
+from sim.scenario import Scenario, ScenarioRun, resolve
+
+DB = load_database()
+
+
+def run(sc: Scenario, cfg=None, history=None):
+    """(raised events as (t, fault), the pipeline) of one scenario through the gateway."""
+    cfg = cfg or load_config()
+    pipe = Pipeline(DB, cfg, CollectingSink(keep_frames=False, topics=set()), ts_source="recorded",
+                    listen_only=True, trend=False, unit_history=history)
+    raised = []
+
+    def observe(m, step):
+        raised.extend((m.t, e.fault) for e in step.events if e.kind == "raised")
+
+    pipe.observers.append(observe)
+    for kind, item in ScenarioRun(sc):
+        if kind == "frame":
+            pipe.on_frame(item)
+    pipe.finish()
+    return raised, pipe
+
+
+def test_the_shipped_configuration_has_a_calibrated_reference():
+    ref = TypeReference.from_config(load_config()["reference"])
+    assert ref.calibrated
+    assert len(ref.start_mean) >= 5
+    assert (ref.sigma_unit > 0).all()
+
+
+@pytest.mark.slow
+def test_a_fault_present_at_power_on_is_found():
+    raised, _ = run(Scenario(duration_s=70, seed=5, fault="oil_pressure_drop", magnitude=60, onset_s=0, ramp_s=0))
+    assert raised and raised[0][1] == "oil_pressure_drop", raised
+    healthy, _ = run(Scenario(duration_s=70, seed=5))
+    assert healthy == []
+
+
+@pytest.mark.slow
+def test_a_fault_that_begins_in_the_start_is_found():
+    raised, _ = run(Scenario(duration_s=70, seed=5, fault="oil_pressure_drop", magnitude=60, onset_s=15, ramp_s=2))
+    assert raised and raised[0][1] == "oil_pressure_drop", raised
+    assert raised[0][0] < 50.0                           # in the start or as soon as it is over
+
+
+@pytest.mark.slow
+def test_a_fault_carried_over_is_named_in_every_cycle_and_never_joins_the_history(tmp_path):
+    """One unit (a drawn unit file), its store on disk: two healthy cycles make its history; then the
+    same fault, there from power-on, in two cycles in a row: named in both, neither added."""
+    store = tmp_path / "trend.sqlite"
+    unit = str(unit_type_file("apu131", 0.03, 4242))
+    cfg = load_config()
+    for seed in (7000, 7001):
+        raised, pipe = run(Scenario(duration_s=70, seed=seed, apu_type=unit, mismatch=0.0), cfg,
+                           load_history(store, "SN1"))
+        assert raised == []
+        assert "added" in remember_cycle(store, "SN1", f"cycle-{seed}", pipe.diagnoser)
+    for seed in (7002, 7003):
+        hist = load_history(store, "SN1")
+        assert len(hist.cycles) == 2
+        raised, pipe = run(Scenario(duration_s=70, seed=seed, apu_type=unit, mismatch=0.0, fault="high_vibration",
+                                    magnitude=2.0, onset_s=0, ramp_s=0), cfg, hist)
+        assert [f for _, f in raised][:1] == ["high_vibration"], raised
+        assert "not added" in remember_cycle(store, "SN1", f"cycle-{seed}", pipe.diagnoser)
+    with UnitReferenceStore(store) as st:
+        assert len(st.history("SN1").cycles) == 2
+        assert st.history("SN2").cycles == []
+
+
+def _reference(calibrated=True) -> TypeReference:
+    rng = np.random.default_rng(3)
+    return TypeReference(rng.normal(size=(6, 7)), np.full(7, 0.8), np.full(7, 0.2), np.full(7, 0.3), 2.0,
+                         np.zeros((3, 7)), np.ones((3, 7)), 4.0, calibrated, np.eye(3) * 0.1)
+
+
+def test_unit_offset_is_the_shrunk_mean_of_its_cycles():
+    ref = _reference()
+    assert UnitHistory().offset(ref)[0].tolist() == [0.0] * 7
+    phi = (1.0, 0.5, 0.2, 0.0, 0.1, -0.2)
+    d = np.arange(7) / 10.0
+    theta = ref.steady(list(phi)) + d
+    cycles = [CycleReference(tuple(theta), phi, 1000)] * 4
+    delta, var, sc2 = UnitHistory("u", cycles).offset(ref, prior_dof=1.0)
+    # identical cycles: no scatter of their own, so s_c^2 = prior 1 dof / (1 + 3) of the type's, floored at 1/4
+    assert sc2 == pytest.approx(np.full(7, 0.3 ** 2 / 4))
+    su2 = 0.8 ** 2
+    gain = 4 * su2 / (4 * su2 + sc2)
+    assert delta == pytest.approx(gain * d)
+    assert var == pytest.approx(su2 * sc2 / (4 * su2 + sc2))
+    assert (var < su2).all()
+
+
+def test_absolute_likelihood_equals_the_dense_mixture():
+    """The Sherman-Morrison form against scipy's multivariate normal on the components it keeps."""
+    cc = load_config()["classifier"]
+    lik = AbsoluteLikelihood(HYPOTHESES, cc)
+    rng = np.random.default_rng(11)
+    comps = fault_directions(cc)
+    for _ in range(20):
+        sigma = rng.uniform(0.1, 2.0, 7)
+        lam = 1.0 / sigma ** 2
+        lam[4] = 0.0                                     # accel_deficit left out, as the test does
+        keep = lam > 0
+        dev = rng.normal(scale=2.0, size=7)
+        fast = lik.loglik(dev, lam)
+        D = np.diag(sigma[keep] ** 2)
+        ref = {h: [] for h in HYPOTHESES}
+        for h, u, m, s, w in comps:
+            s_abs = max(s, m)
+            uk = u[keep]
+            ref[h].append(np.log(w) + multivariate_normal(m * uk, D + s_abs ** 2 * np.outer(uk, uk)).logpdf(dev[keep]))
+        ref["healthy"] = [multivariate_normal(np.zeros(keep.sum()), D).logpdf(dev[keep])]
+        ref["unknown"] = [multivariate_normal(np.zeros(keep.sum()), D * cc["unknown_inflation"]).logpdf(dev[keep])]
+        dense = np.array([np.logaddexp.reduce(ref[h]) for h in HYPOTHESES])
+        assert fast - fast[0] == pytest.approx(dense - dense[0], abs=1e-8)
+
+
+def test_fuse_floors_each_fault_at_the_prior_and_normalises():
+    p = fuse([0.999, 1e-9, 1e-3] + [0.0] * 5, np.array([0.0, 5.0, 0.0, 0, 0, 0, 0, 0]), 0.01)
+    assert sum(p) == pytest.approx(1.0)
+    assert p[1] > p[2] == p[3] > 0.0                     # the prior lifted fault 1, the likelihood did the rest
+    assert p[1] == pytest.approx(0.01 * np.exp(5.0) / (0.999 + 0.01 * np.exp(5.0) + 0.01 * 6), rel=1e-9)
+
+
+def test_uncalibrated_reference_keeps_the_cycle_record_and_adds_no_evidence():
+    cfg = load_config(None, {"reference": {"calibrated": False}})
+    raised, pipe = run(Scenario(duration_s=70, seed=9), cfg)
+    ref = pipe.diagnoser.reference
+    assert ref.loglik.tolist() == [0.0] * len(HYPOTHESES)
+    rec = ref.cycle_record()
+    assert rec is not None and rec.samples >= 500
+
+
+@pytest.mark.parametrize("phase", ONSET_PHASES)
+def test_onsets_fall_in_their_phase(phase):
+    for seed in range(20):
+        sc = resolve(Scenario(duration_s=150, seed=seed))
+        prof = sc.profile
+        onset, ramp = onset_in_phase(phase, np.random.default_rng(seed), prof, 150.0, RAMP_RANGES["egt_overtemp"])
+        if phase == "poweron":
+            assert (onset, ramp) == (0.0, 0.0)
+        elif phase == "start":
+            assert 3.0 <= onset <= 25.0 and ramp <= 10.0
+        elif phase == "run":
+            assert 40.0 <= onset <= prof.cooldown_at_s and onset < prof.cooldown_at_s
+        else:
+            assert prof.cooldown_at_s < onset <= prof.shutdown_at_s - 5.0 and ramp <= 2.0
