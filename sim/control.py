@@ -19,14 +19,21 @@ with d = delta / sqrt(theta) (corrected-flow schedules), W_acc the acceleration
 schedule (start fuel limit) and `trim` the hung-start enrichment: while the start
 is stalled (governor on the limit, dn/dt below the stall rate, speed below 90 %)
 trim rises at hung_trim_rate_per_s up to hung_trim_max.
+
+What an APU type may change by its [ecu] table (sim.schedules; the defaults are apu131's): the start
+set point (start_schedule: the staircase or a continuous ramp), light-off on a speed as well as a time
+(light_off_speed: fuel and ignition at light_off_s or later, once the speed is reached), the shape of
+the acceleration limit (accel_limit_form), an EGT limiter min-selected with the governor
+(W_cmd = max(W_min * d, min(W_gov, W_egt)), sim.schedules.EgtLimiter) and an EGT over-temperature
+auto-shutdown (egt_trip_k) beside the overspeed one.
 """
 
 from __future__ import annotations
 
-import bisect
 from dataclasses import dataclass
 
 from sim.profiles import MODE_INDEX, Profile
+from sim.schedules import EgtLimiter, accel_limit, start_schedule
 
 OFF, START, ACCEL, RUN, LOAD, COOLDOWN, SHUTDOWN = (MODE_INDEX[m] for m in (
     "OFF", "START", "ACCEL", "RUN", "LOAD", "COOLDOWN", "SHUTDOWN"))
@@ -50,19 +57,19 @@ class EngineControl:
         e = apu_type["ecu"]
         st = apu_type["starter"]
         self.rated = float(apu_type["spool"]["rated_speed_rpm"])
-        self.plateaus = [float(x) for x in e["start_plateaus_rpm"]]
-        self.plateau_t = [float(x) for x in e["start_plateau_times_s"]]
+        self.schedule = start_schedule(e)
         self.light_off_s = float(e["light_off_s"])
+        self.light_off_speed = float(e.get("light_off_speed", 0.0))
         self.light_off_fuel = float(e["light_off_fuel_kgh"])
         self.cut_speed = float(e["starter_cutout_speed"])
         self.cut_time = float(e["starter_cutout_time_s"])
         self.avail_speed = float(e["available_speed"])
         self.avail_delay = float(e["available_delay_s"])
         self.overspeed = float(e["overspeed_trip"])
+        self.egt_trip = float(e.get("egt_trip_k", "inf"))
+        self.egt_limiter = EgtLimiter.from_type(e)
         self.kp = float(e["governor_kp_kgh_per_rpm"])
         self.ki = float(e["governor_ki_kgh_per_rpm_s"])
-        self.acc_n = [float(x) for x in e["accel_schedule_speed"]]
-        self.acc_w = [float(x) for x in e["accel_schedule_fuel_kgh"]]
         self.min_fuel = float(e["min_fuel_kgh"])
         self.trim_rate = float(e["hung_trim_rate_per_s"])
         self.trim_max = float(e["hung_trim_max"])
@@ -77,7 +84,9 @@ class EngineControl:
         self.profile = profile
         self.nominal_drag = nominal_drag     # callable n -> N m (the ECU's drag schedule for this ambient)
         theta = profile.inlet_temp_k / 288.15
-        self.dens = (profile.ambient_pressure_kpa / 101.325) / theta ** 0.5
+        delta = profile.ambient_pressure_kpa / 101.325
+        self.dens = delta / theta ** 0.5
+        self.accel_limit = accel_limit(e, theta, delta)   # n -> the acceleration fuel limit here, kg/h
         self.out = ControlOutput()
         self.ref = 0.0   # the reference ramps up from standstill at the rate limit
         self.integ = 0.0
@@ -92,22 +101,11 @@ class EngineControl:
         self.ndot = 0.0
         self.t_prev: float | None = None
         self.start_complete_s: float | None = None   # time of reaching 95 % speed
+        self.egt_limited = False   # the EGT limiter had the fuel on the last tick
 
-    def accel_limit(self, n: float) -> float:
-        """W_acc(n), ISA kg/h (piecewise linear table)."""
-        xs, ys = self.acc_n, self.acc_w
-        if n <= xs[0]:
-            return ys[0]
-        if n >= xs[-1]:
-            return ys[-1]
-        i = bisect.bisect_right(xs, n) - 1
-        return ys[i] + (ys[i + 1] - ys[i]) * (n - xs[i]) / (xs[i + 1] - xs[i])
-
-    def _setpoint(self, t: float) -> float:
-        i = bisect.bisect_right(self.plateau_t, t) - 1
-        return self.plateaus[max(i, 0)]
-
-    def tick(self, t: float, n: float) -> ControlOutput:
+    def tick(self, t: float, n: float, egt_k: float | None = None) -> ControlOutput:
+        """One 10-ms task: n the speed pickup (fraction of 100 %), egt_k the EGT reading (K; for the
+        EGT limiter and trip, ignored by a type without them)."""
         # Runs every 10 ms: state read once into locals and written back once, min/max of two floats as
         # conditional expressions giving the same value (min(1.0, x) is x if x < 1.0 else 1.0, and so on)
         t_prev = self.t_prev
@@ -125,7 +123,7 @@ class EngineControl:
         starter_on = self.starter_on
         if n >= self.avail_speed and self.start_complete_s is None:
             self.start_complete_s = t
-        if n > self.overspeed:
+        if n > self.overspeed or (egt_k is not None and egt_k > self.egt_trip):
             self.tripped = True
         shutdown = self.tripped or (p.shutdown_at_s is not None and t >= p.shutdown_at_s)
         # ---- set point and mode
@@ -134,7 +132,7 @@ class EngineControl:
             mode = SHUTDOWN if n > 0.05 else OFF
             starter_on = self.starter_on = False
         elif available_at is None:
-            sp = self._setpoint(t)
+            sp = self.schedule(t)
             if starter_on and (n >= self.cut_speed or t >= self.cut_time):
                 starter_on = self.starter_on = False
             mode = START if starter_on else ACCEL
@@ -146,7 +144,7 @@ class EngineControl:
             else:
                 self.above_since = None
         else:
-            sp = self.plateaus[-1]
+            sp = self.schedule.final
             mode = RUN
         gen_kw, bleed = 0.0, 0.0
         if available_at is not None and not shutdown:
@@ -183,14 +181,14 @@ class EngineControl:
         fuel = 0.0
         if not shutdown:
             dens = self.dens
-            if not lit and t >= self.light_off_s:
+            if not lit and t >= self.light_off_s and n >= self.light_off_speed:
                 lit = self.lit = True
                 self.integ = self.light_off_fuel * dens
             if lit:
                 kp, ki, integ = self.kp, self.ki, self.integ
                 e_rpm = ref - rpm
                 lo = self.min_fuel * dens
-                hi = self.accel_limit(n) * dens * self.trim
+                hi = self.accel_limit(n) * self.trim
                 u = kp * e_rpm + integ
                 if u > hi:
                     fuel = hi
@@ -210,6 +208,8 @@ class EngineControl:
                 else:
                     fuel = u
                     integ += ki * e_rpm * dt
+                if self.egt_limiter is not None and egt_k is not None:
+                    fuel, integ = self._limit_egt(fuel, integ, lo, e_rpm, egt_k, available_at is not None, dt)
                 self.integ = integ
         else:
             self.lit = False
@@ -221,3 +221,14 @@ class EngineControl:
         o.generator_kw = gen_kw
         o.bleed_pct = bleed
         return o
+
+    def _limit_egt(self, fuel: float, integ: float, lo: float, e_rpm: float, egt_k: float, available: bool,
+                   dt: float) -> tuple[float, float]:
+        """min-select of the governor's fuel and the EGT limiter's (never below the lean limit lo); while the
+        limiter has the fuel the governor's integrator is back-calculated to it (no windup)."""
+        w_egt = self.egt_limiter.demand(self.out.fuel_cmd_kgh, egt_k, available, dt)
+        self.egt_limited = w_egt < fuel
+        if self.egt_limited:
+            fuel = w_egt if w_egt > lo else lo
+            integ = fuel - self.kp * e_rpm
+        return fuel, integ

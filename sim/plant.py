@@ -28,9 +28,17 @@ EGT (first-order lag tau_egt towards)
     EGT_ss = T_in + b * n^2 * theta + a * far + excess_egt * W_f / W_f,full
     far    = W_f / m_air,  m_air = m_100 * n * delta / theta
 
-Oil pressure (lag tau_p towards) p_ss = (p0 * (1 - exp(-n/0.05)) + k * n^2) * (1 - c_v (T_oil - 60)) - drop * n^2.
+Oil pressure (lag tau_p towards) p_ss = min(p_pump, p_reg) - drop * n^2,
+    p_pump = (p0 * (1 - exp(-n/0.05)) + k * n^2) * (1 - c_v (T_oil - 60))
+    (p_reg: the type's pressure regulator, [oil] regulated_pressure_kpa; none: p_ss = p_pump - drop * n^2).
 Oil temperature (lag tau_T towards) T_in - 273.15 + (offset * min(1, n/0.1) + r_n * n + r_l * P_gen) + rise.
 Vibration (RMS detector lag towards) (v_0 + excess) * n^2 + u * n^2 * A(n / n_c), A = resonance amplification.
+
+Optional subsystems, switched on by the type file (sim.subsystems; apu131 has none): a load compressor
+with inlet guide vanes ([load_compressor]: T_bleed = T_b100 * igv^e * n^2 * delta / sqrt(theta), the
+vanes slewing towards their schedule on bleed demand and inlet temperature) and the oil pressure
+regulator above. Type-specific unit-to-unit spread: [unit_spread] extra = ["section.key", ...], drawn
+after UNIT_SPREAD's.
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from gateway.errors import UsageError
+from sim.subsystems import IgvLoadCompressor, regulated_oil_pressure
 
 TYPES_DIR = Path(__file__).resolve().parent / "types"
 ISA_T_K = 288.15
@@ -61,13 +70,18 @@ UNIT_SPREAD: tuple[tuple[str, str], ...] = (
 )
 
 
+def known_types() -> list[str]:
+    """The APU types shipped in sim/types/ (their names)."""
+    return sorted(f.stem for f in TYPES_DIR.glob("*.toml"))
+
+
 def load_apu_type(name_or_path: str | Path = "apu131") -> dict[str, Any]:
     """The parameters of one APU type (sim/types/NAME.toml, or a path to such a file)."""
     p = Path(name_or_path)
     if p.suffix != ".toml":
         p = TYPES_DIR / f"{name_or_path}.toml"
     if not p.is_file():
-        known = ", ".join(sorted(f.stem for f in TYPES_DIR.glob("*.toml")))
+        known = ", ".join(known_types())
         raise UsageError(f"APU type {name_or_path!r}: no file {p} (known types: {known})")
     try:
         with p.open("rb") as fh:
@@ -77,11 +91,17 @@ def load_apu_type(name_or_path: str | Path = "apu131") -> dict[str, Any]:
 
 
 def draw_unit(apu_type: dict[str, Any], mismatch: float, rng: np.random.Generator) -> dict[str, Any]:
-    """One unit of the type: every UNIT_SPREAD parameter scaled by 1 + mismatch * z, z ~ N(0,1) clipped to +-2.5."""
+    """One unit of the type: every UNIT_SPREAD parameter scaled by 1 + mismatch * z, z ~ N(0,1) clipped to +-2.5;
+    then the type's own [unit_spread] extra parameters ("section.key") the same way, drawn after them."""
     unit = {k: dict(v) if isinstance(v, dict) else v for k, v in apu_type.items()}
     z = np.clip(rng.standard_normal(len(UNIT_SPREAD)), -2.5, 2.5)
     for (sec, key), zi in zip(UNIT_SPREAD, z):
         unit[sec][key] = float(apu_type[sec][key]) * (1.0 + mismatch * float(zi))
+    extra = [tuple(name.split(".", 1)) for name in apu_type.get("unit_spread", {}).get("extra", [])]
+    if extra:
+        z = np.clip(rng.standard_normal(len(extra)), -2.5, 2.5)
+        for (sec, key), zi in zip(extra, z):
+            unit[sec][key] = float(apu_type[sec][key]) * (1.0 + mismatch * float(zi))
     return unit
 
 
@@ -111,6 +131,7 @@ class PlantState:
     oil_temp: float = 15.0    # degC
     vibration: float = 0.0    # mm/s
     starter_torque: float = 0.0  # delivered starter torque, N m
+    igv: float = 0.0          # load compressor inlet guide vanes, fraction of full open (types with IGVs)
     # ECU sensor front ends (lagged readings before noise)
     s_speed: float = 0.0
     s_egt: float = ISA_T_K
@@ -150,6 +171,8 @@ class ApuPlant:
         self.comb_c0 = float(tu["combustion_loss_low_speed"])
         self.comb_c1 = float(tu["combustion_loss_speed"])
         self.tau_valve = float(tu["fuel_valve_lag_s"])
+        reg = oi.get("regulated_pressure_kpa")
+        self.oil_reg = None if reg is None else float(reg)   # pressure regulator (None: pump pressure only)
         self.hung_turbine = float(tu.get("hung_start_turbine_share", 0.5))
         self.st_tmax = float(st["max_torque_nm"])
         self.st_pmax = float(st["max_power_kw"]) * 1e3
@@ -175,7 +198,10 @@ class ApuPlant:
         self.delta = self.ambient_pressure_kpa / ISA_P_KPA
         self.density = self.delta / math.sqrt(self.theta)   # drag and schedule correction delta/sqrt(theta)
         self.wf_full = self.full_power_fuel_kgh()
+        self.igv = IgvLoadCompressor.from_type(u, self.inlet_temp_k)   # None: bleed torque ~ bleed demand
         s = self.state
+        if self.igv is not None:
+            s.igv = self.igv.igv_min
         s.egt = s.s_egt = self.inlet_temp_k
         s.oil_temp = s.s_oil_temp = self.inlet_temp_k - 273.15
         self._alpha_cache: dict[float, tuple[float, ...]] = {}
@@ -237,6 +263,7 @@ class ApuPlant:
         vib_nc, vib_u, vib0 = self.vib_nc, self.vib_u, self.vib0
         tc100, tb100, eta_gen, oil_rl, work = self.tc100, self.tb100, self.eta_gen, self.oil_rl, self.work
         hung_turbine = self.hung_turbine
+        oil_reg, igv = self.oil_reg, self.igv
         # constant (each was the first-evaluated sub-expression of its term)
         work_pow = self.work_exp - 1.0
         bump_wh = 1.5 * bump_w
@@ -253,7 +280,11 @@ class ApuPlant:
             m_hung = fx.starter_loss
             st_keep = 1.0 - m_hung
             eff_work = fx.turbine_efficiency * work
-            drag_coef = tc100 + tb100 * bleed_pct * 0.01
+            if igv is None:
+                drag_coef = tc100 + tb100 * bleed_pct * 0.01
+            else:   # the vanes move once per call (an ECU tick), the torque follows them
+                s.igv = igv.slew(s.igv, bleed_pct, steps * dt)
+                drag_coef = tc100 + tb100 * igv.torque_fraction(s.igv)
             gen_w = generator_kw * 1e3
             oil_load = oil_rl * generator_kw
             egt_excess, oil_rise, oil_drop = fx.egt_excess_k, fx.oil_temp_rise_degc, fx.oil_drop_kpa
@@ -306,8 +337,10 @@ class ApuPlant:
                 oil_t_ss = (inlet_c + oil_off * (n * 10.0 if n < 0.1 else 1.0)
                             + oil_rn * n + oil_load + oil_rise)
                 oil_t = oil_t + a_ot * (oil_t_ss - oil_t)
-                p_ss = ((oil_p0 * (1.0 - exp(-n / 0.05)) + oil_k * n2) * (1.0 - oil_visc * (oil_t - 60.0))
-                        - oil_drop * n2)
+                p_ss = (oil_p0 * (1.0 - exp(-n / 0.05)) + oil_k * n2) * (1.0 - oil_visc * (oil_t - 60.0))
+                if oil_reg is not None:
+                    p_ss = regulated_oil_pressure(p_ss, oil_reg)
+                p_ss = p_ss - oil_drop * n2
                 if p_ss < 0.0:
                     p_ss = 0.0
                 oil_p = oil_p + a_op * (p_ss - oil_p)

@@ -9,17 +9,22 @@ down); the ECU applies load and bleed only once the APU is "available"
 
 Randomised per seed within these limits (PROFILE_LIMITS): inlet temperature
 250-320 K, ambient pressure 70-103 kPa, 2-4 generator steps of 15-90 kW, 1-2
-bleed steps of 20-100 %, the step times, the cool-down length.
+bleed steps of 20-100 %, the step times, the cool-down length. An APU type may set its own
+limits in its type file's [profile] table (any PROFILE_LIMITS key; e.g. apu36: hot and cold days and
+high airports, inlet 233-323 K, ambient pressure 61.6-104 kPa, i.e. sea level to ~4,000 m); the
+draws are the same in number and order whatever the limits.
 """
 
 from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from gateway.contract import MODES
+from gateway.errors import UsageError
 
 MODE_INDEX = {m: i for i, m in enumerate(MODES)}
 
@@ -85,9 +90,20 @@ def _steps(rng: np.random.Generator, t_lo: float, t_hi: float, count: int, lo: f
     return [(t, v) for t, v in out if t < t_hi + 8.0]
 
 
-def draw_profile(rng: np.random.Generator, duration_s: float = 150.0) -> Profile:
-    """A random cycle of `duration_s` within PROFILE_LIMITS (same rng state -> same profile)."""
-    L = PROFILE_LIMITS
+def profile_limits(apu_type: dict[str, Any] | None) -> dict[str, Any]:
+    """PROFILE_LIMITS with the type's own [profile] values in place of the defaults (unknown keys refused)."""
+    own = (apu_type or {}).get("profile", {})
+    unknown = sorted(set(own) - set(PROFILE_LIMITS))
+    if unknown:
+        raise UsageError(f"[profile] {', '.join(unknown)}: unknown; use {', '.join(PROFILE_LIMITS)}")
+    return {**PROFILE_LIMITS, **own}
+
+
+def draw_profile(rng: np.random.Generator, duration_s: float = 150.0,
+                 limits: dict[str, Any] | None = None) -> Profile:
+    """A random cycle of `duration_s` within `limits` (default PROFILE_LIMITS; see profile_limits), the same
+    profile for the same rng state."""
+    L = PROFILE_LIMITS if limits is None else limits
     inlet = round(float(rng.uniform(*L["inlet_temp_k"])), 2)
     pamb = round(float(rng.uniform(*L["ambient_pressure_kpa"])), 2)
     n_gen = int(rng.integers(L["generator_steps"][0], L["generator_steps"][1] + 1))

@@ -32,7 +32,7 @@ from sim.control import EngineControl
 from sim.ecu import TICK_S, EcuFrameEncoder
 from sim.faults import FaultSpec, PlantFaults, check_fault, draw_fault
 from sim.plant import HEALTHY, ApuPlant, draw_unit, load_apu_type
-from sim.profiles import Profile, draw_profile
+from sim.profiles import Profile, draw_profile, profile_limits
 from sim.sensors import SensorBank
 
 DEFAULT_DURATION_S = 150.0
@@ -120,7 +120,8 @@ def fault_spec(sc: Scenario) -> FaultSpec | None:
 def resolve(sc: Scenario) -> Scenario:
     """The same scenario with every drawn quantity written out (fault fields and profile)."""
     spec = fault_spec(sc)
-    prof = sc.profile or draw_profile(_streams(sc.seed)["profile"], sc.duration_s)
+    prof = sc.profile or draw_profile(_streams(sc.seed)["profile"], sc.duration_s,
+                                      profile_limits(load_apu_type(sc.apu_type)))
     if spec is None:
         return replace(sc, fault=None, profile=prof)
     return replace(sc, onset_s=spec.onset_s, ramp_s=spec.ramp_s, magnitude=spec.magnitude, sensor=spec.sensor,
@@ -197,7 +198,10 @@ class ScenarioRun:
             "vibration": n_ticks // per["APU_EngineData2"] + 1,
             "inlet_temp": n_ticks // per["APU_Ambient"] + 1, "ambient_pressure": n_ticks // per["APU_Ambient"] + 1,
         }
-        sensors = SensorBank(apu_type, counts, rs["noise"], sc.noise_scale, spec)
+        periods = {name: per[msg] * TICK_S for msg, names in (
+            ("APU_EngineData1", ("rotor_speed", "egt", "fuel_flow")), ("APU_EngineData2", ("oil_pressure", "oil_temp",
+             "vibration")), ("APU_Ambient", ("inlet_temp", "ambient_pressure"))) for name in names}
+        sensors = SensorBank(apu_type, counts, rs["noise"], sc.noise_scale, spec, periods)
         # The readings, the same as Sensor.read gives, through Sensor.reader (a channel without a fault
         # adds its next noise sample by a C-level next() instead of read()'s index and fault checks)
         rd_speed, rd_egt, rd_fuel, rd_oil_p, rd_oil_t, rd_vib, rd_inlet, rd_amb = (
@@ -256,7 +260,7 @@ class ScenarioRun:
                    for k in range(cyc)]
         for k in range(n_ticks + 1):
             t = k * TICK_S
-            o = tick(t, s.s_speed)
+            o = tick(t, s.s_speed, s.s_egt)
             if is_hung:
                 level = 1.0 if ctrl.start_complete_s is None else 0.0
             else:
