@@ -39,7 +39,7 @@ import numpy as np
 
 from gateway.errors import UsageError
 from sim.plant import draw_unit, load_apu_type
-from sim.profiles import Profile, draw_profile
+from sim.profiles import Profile, draw_profile, profile_limits
 from sim.scenario import Scenario, ScenarioRun
 
 MODES: dict[str, str] = {"turbine": "egt_overtemp", "oil_pump": "oil_pressure_drop", "bearing": "high_vibration"}
@@ -165,12 +165,14 @@ def limit_magnitude(d: Degradation, unit_path: Path) -> tuple[float, list[tuple[
     return min(roots), pts
 
 
-def cycle_profile(rng: np.random.Generator, duration_s: float) -> Profile:
+def cycle_profile(rng: np.random.Generator, duration_s: float, limits: dict | None = None) -> Profile:
     """One cycle's demands: the ambient (and, for cycles of 90 s or more, cool-down and shutdown) as
-    sim.profiles draws them, with one generator-load step (25-65 kW) and no or one bleed step (20-60 %)
+    sim.profiles draws them within `limits` (the type's, sim.profiles.profile_limits), with one
+    generator-load step (25-65 kW, at most the type's largest) and no or one bleed step (20-60 %)
     when the APU is available, so that a short cycle still has a stretch of steady running."""
-    base = draw_profile(rng, duration_s)
-    load = round(float(rng.uniform(25.0, 65.0)))
+    base = draw_profile(rng, duration_s, limits)
+    top = 65.0 if limits is None else min(65.0, float(limits["generator_kw"][1]))
+    load = round(float(rng.uniform(25.0, top)))
     bleed = round(float(rng.uniform(20.0, 60.0))) if rng.random() < 0.5 else 0.0
     return Profile(duration_s=duration_s, inlet_temp_k=base.inlet_temp_k, ambient_pressure_kpa=base.ambient_pressure_kpa,
                    generator_steps=[(38.0, float(load))], bleed_steps=[(38.0, bleed)] if bleed else [],
@@ -190,13 +192,14 @@ def degradation_plan(d: Degradation) -> DegradationPlan:
     seeds = rng.integers(0, 2**31 - 1, size=int(d.cycles))
     quantity, direction, key = TRUTH_PARAMETER[d.mode]
     prof_rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(d.seed), 0x9F0F])))
+    limits = profile_limits(load_apu_type(d.apu_type))
     for i in range(int(d.cycles)):
         mag = max(0.0, d.initial + d.rate * i + d.scatter * d.rate * float(z[i]))
         fault = MODES[d.mode] if mag > 0 else None
         sc = Scenario(duration_s=d.duration_s, seed=int(seeds[i]), fault=fault, onset_s=0.0 if fault else None,
                       ramp_s=0.0 if fault else None, magnitude=round(mag, 6) if fault else None, mismatch=0.0,
                       noise_scale=d.noise_scale, apu_type=str(unit_path), t0=i * d.cycle_spacing_s,
-                      profile=cycle_profile(prof_rng, d.duration_s))
+                      profile=cycle_profile(prof_rng, d.duration_s, limits))
         extra = {"degradation": {
             "mode": d.mode, "fault": MODES[d.mode], "rate": d.rate, "cycle": i, "cycles": int(d.cycles),
             "magnitude": mag, "mean_magnitude": d.initial + d.rate * i, "scatter": d.scatter,

@@ -109,21 +109,24 @@ def accel_limit(e: dict[str, Any], theta: float, delta: float):
 
 
 class EgtLimiter:
-    """The EGT limiter's fuel demand, min-selected with the governor's (an integrating limiter):
+    """The EGT limiter's fuel demand, min-selected with the governor's (a PI limiter in velocity form):
 
-        W_egt(k) = W(k-1) - r * dt * (EGT - EGT_lim)   while EGT > EGT_lim   (else no limit: infinity)
+        W_egt(k) = W(k-1) - k_p * (e_k - e_(k-1)) - r * dt * e_k,   e = EGT - EGT_lim,   while e_k > 0
+        W_egt(k) = infinity (no limit)                                                     while e_k <= 0
 
     on the ECU's EGT reading, EGT_lim the start limit until the APU is available, the run limit after;
     W(k-1) the fuel commanded on the previous tick. Above the limit the command falls at r kg/h per K of
-    excess per second until EGT is back at the limit (no offset); at or below it the governor has the
-    fuel. The governor's integrator is back-calculated while the limiter has the fuel, so the hand-back
-    is bumpless.
+    excess per second until EGT is back at the limit (no offset), the proportional part damping the
+    loop's lags (combustor, probe); at or below it the governor has the fuel. The governor's integrator
+    is back-calculated while the limiter has the fuel, so the hand-back is bumpless.
     """
 
     def __init__(self, e: dict[str, Any]) -> None:
         self.start_limit = float(e["egt_limit_start_k"])
         self.run_limit = float(e["egt_limit_run_k"])
         self.rate = float(e["egt_limiter_rate_kgh_per_k_s"])
+        self.gain = float(e.get("egt_limiter_gain_kgh_per_k", 0.0))
+        self.excess = 0.0   # e on the last tick (0 while at or below the limit)
 
     @classmethod
     def from_type(cls, e: dict[str, Any]) -> "EgtLimiter | None":
@@ -131,6 +134,8 @@ class EgtLimiter:
 
     def demand(self, last_fuel_kgh: float, egt_k: float, available: bool, dt: float) -> float:
         limit = self.run_limit if available else self.start_limit
-        if egt_k <= limit:
+        excess = egt_k - limit
+        prev, self.excess = self.excess, max(excess, 0.0)
+        if excess <= 0.0:
             return float("inf")
-        return last_fuel_kgh - self.rate * dt * (egt_k - limit)
+        return last_fuel_kgh - self.gain * (excess - prev) - self.rate * dt * excess

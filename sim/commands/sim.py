@@ -12,6 +12,7 @@ from gateway.bus import add_bus_arguments, bus_kwargs, open_bus
 from gateway.contract import FAULTS, MEASURED_NAMES, default_dbc_path
 from gateway.errors import UsageError
 from sim.faults import SENSOR_KINDS
+from sim.plant import known_types
 from sim.scenario import DEFAULT_DURATION_S, Scenario, ScenarioRun, scenario_dict
 
 FILE_SUFFIXES = (".mcap", ".log", ".asc", ".blf")
@@ -59,7 +60,9 @@ class SimCommand:
                        help="probability that a frame is lost (default 0)")
         p.add_argument("--t0", type=_float("--t0"), default=None, metavar="S",
                        help="timestamp of the first frame (default 0 for files, now for a bus)")
-        p.add_argument("--apu-type", default="apu131", help="APU type (sim/types/NAME.toml) or a .toml path")
+        p.add_argument("--apu-type", default="apu131", metavar="TYPE",
+                       help=f"APU type: one of {', '.join(known_types())} (sim/types/NAME.toml), or a path to "
+                            "such a .toml file (default apu131)")
         p.add_argument("--dbc", help="DBC file (default: the shipped dbc/apu.dbc)")
         p.add_argument("-o", "--output", metavar="FILE", help="write to FILE (.mcap .log .asc .blf) instead of a bus; "
                        "with --cycles a directory (DIR/cycle_0000.mcap ...) or a pattern with {cycle} (e.g. "
