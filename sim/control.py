@@ -23,9 +23,11 @@ trim rises at hung_trim_rate_per_s up to hung_trim_max.
 What an APU type may change by its [ecu] table (sim.schedules; the defaults are apu131's): the start
 set point (start_schedule: the staircase or a continuous ramp), light-off on a speed as well as a time
 (light_off_speed: fuel and ignition at light_off_s or later, once the speed is reached), the shape of
-the acceleration limit (accel_limit_form), an EGT limiter min-selected with the governor
-(W_cmd = max(W_min * d, min(W_gov, W_egt)), sim.schedules.EgtLimiter) and an EGT over-temperature
-auto-shutdown (egt_trip_k) beside the overspeed one.
+the acceleration limit (accel_limit_form), in the start an EGT limiter min-selected with the
+governor (W_cmd = max(W_min * d, min(W_gov, W_egt)), sim.schedules.EgtLimiter), in running bleed
+shedding on EGT (sim.schedules.BleedShedder: the bleed applied, and sent as BleedDemand, is the demand
+times a share the EGT limit sets), and an EGT over-temperature auto-shutdown (egt_trip_k) beside the
+overspeed one.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from sim.profiles import MODE_INDEX, Profile
-from sim.schedules import EgtLimiter, accel_limit, start_schedule
+from sim.schedules import BleedShedder, EgtLimiter, accel_limit, start_schedule
 
 OFF, START, ACCEL, RUN, LOAD, COOLDOWN, SHUTDOWN = (MODE_INDEX[m] for m in (
     "OFF", "START", "ACCEL", "RUN", "LOAD", "COOLDOWN", "SHUTDOWN"))
@@ -67,7 +69,8 @@ class EngineControl:
         self.avail_delay = float(e["available_delay_s"])
         self.overspeed = float(e["overspeed_trip"])
         self.egt_trip = float(e.get("egt_trip_k", "inf"))
-        self.egt_limiter = EgtLimiter.from_type(e)
+        self.egt_limiter = EgtLimiter.from_type(e)      # the start's EGT limit (fuel)
+        self.bleed_shedder = BleedShedder.from_type(e)  # the running EGT limit (bleed)
         self.kp = float(e["governor_kp_kgh_per_rpm"])
         self.ki = float(e["governor_ki_kgh_per_rpm_s"])
         self.min_fuel = float(e["min_fuel_kgh"])
@@ -153,6 +156,8 @@ class EngineControl:
             else:
                 gen_kw, bleed = p.demand(t)
                 mode = LOAD if (gen_kw > 0.0 or bleed > 0.0) else RUN
+                if self.bleed_shedder is not None and egt_k is not None:
+                    bleed = self.bleed_shedder.apply(bleed, egt_k, dt)
         # ---- reference (rate limited)
         ref = self.ref
         step = self.ref_rate * dt
@@ -208,8 +213,8 @@ class EngineControl:
                 else:
                     fuel = u
                     integ += ki * e_rpm * dt
-                if self.egt_limiter is not None and egt_k is not None:
-                    fuel, integ = self._limit_egt(fuel, integ, lo, e_rpm, egt_k, available_at is not None, dt)
+                if self.egt_limiter is not None and egt_k is not None and available_at is None:
+                    fuel, integ = self._limit_egt(fuel, integ, lo, e_rpm, egt_k, dt)
                 self.integ = integ
         else:
             self.lit = False
@@ -222,11 +227,11 @@ class EngineControl:
         o.bleed_pct = bleed
         return o
 
-    def _limit_egt(self, fuel: float, integ: float, lo: float, e_rpm: float, egt_k: float, available: bool,
+    def _limit_egt(self, fuel: float, integ: float, lo: float, e_rpm: float, egt_k: float,
                    dt: float) -> tuple[float, float]:
         """min-select of the governor's fuel and the EGT limiter's (never below the lean limit lo); while the
         limiter has the fuel the governor's integrator is back-calculated to it (no windup)."""
-        w_egt = self.egt_limiter.demand(self.out.fuel_cmd_kgh, egt_k, available, dt)
+        w_egt = self.egt_limiter.demand(self.out.fuel_cmd_kgh, egt_k, dt)
         self.egt_limited = w_egt < fuel
         if self.egt_limited:
             fuel = w_egt if w_egt > lo else lo

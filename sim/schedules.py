@@ -13,8 +13,9 @@ Acceleration (start fuel) limit (accel_limit_form):
   corrected speed (accel_ratio_speed_corrected, accel_ratio_fuel_kgh): on a hot day the schedule slides
   to higher physical speed, and it does not grow as 1 / sqrt(theta).
 
-EGT limiter (egt_limit_start_k, egt_limit_run_k, egt_limiter_rate_kgh_per_k_s; absent: none): see
-EgtLimiter.
+EGT limits (absent: none): in the start a fuel limiter (egt_limit_start_k, egt_limiter_rate_kgh_per_k_s,
+egt_limiter_gain_kgh_per_k; EgtLimiter), once available bleed shedding (egt_limit_run_k,
+bleed_shed_rate_per_k_s, bleed_restore_rate_per_s; BleedShedder).
 """
 
 from __future__ import annotations
@@ -109,33 +110,62 @@ def accel_limit(e: dict[str, Any], theta: float, delta: float):
 
 
 class EgtLimiter:
-    """The EGT limiter's fuel demand, min-selected with the governor's (a PI limiter in velocity form):
+    """The start's EGT limiter: a fuel demand min-selected with the governor's (PI in velocity form),
 
-        W_egt(k) = W(k-1) - k_p * (e_k - e_(k-1)) - r * dt * e_k,   e = EGT - EGT_lim,   while e_k > 0
-        W_egt(k) = infinity (no limit)                                                     while e_k <= 0
+        W_egt(k) = W(k-1) - k_p * (e_k - e_(k-1)) - r * dt * e_k,   e = EGT - EGT_start,   while e_k > 0
+        W_egt(k) = infinity (no limit)                                                       while e_k <= 0
 
-    on the ECU's EGT reading, EGT_lim the start limit until the APU is available, the run limit after;
-    W(k-1) the fuel commanded on the previous tick. Above the limit the command falls at r kg/h per K of
-    excess per second until EGT is back at the limit (no offset), the proportional part damping the
-    loop's lags (combustor, probe); at or below it the governor has the fuel. The governor's integrator
-    is back-calculated while the limiter has the fuel, so the hand-back is bumpless.
+    on the ECU's EGT reading, until the APU is available; W(k-1) the fuel commanded on the previous tick.
+    Above the limit the command falls at r kg/h per K of excess per second until EGT is back at the limit
+    (no offset), the proportional part damping the loop's lags (combustor, probe); at or below it the
+    governor has the fuel. The governor's integrator is back-calculated while the limiter has the fuel,
+    so the hand-back is bumpless. (Once available, EGT is held by shedding bleed instead: BleedShedder;
+    trimming fuel at full load would pull the speed down, and with it the air flow: EGT would rise.)
     """
 
     def __init__(self, e: dict[str, Any]) -> None:
-        self.start_limit = float(e["egt_limit_start_k"])
-        self.run_limit = float(e["egt_limit_run_k"])
+        self.limit = float(e["egt_limit_start_k"])
         self.rate = float(e["egt_limiter_rate_kgh_per_k_s"])
         self.gain = float(e.get("egt_limiter_gain_kgh_per_k", 0.0))
         self.excess = 0.0   # e on the last tick (0 while at or below the limit)
 
     @classmethod
     def from_type(cls, e: dict[str, Any]) -> "EgtLimiter | None":
-        return cls(e) if "egt_limit_run_k" in e else None
+        return cls(e) if "egt_limit_start_k" in e else None
 
-    def demand(self, last_fuel_kgh: float, egt_k: float, available: bool, dt: float) -> float:
-        limit = self.run_limit if available else self.start_limit
-        excess = egt_k - limit
+    def demand(self, last_fuel_kgh: float, egt_k: float, dt: float) -> float:
+        excess = egt_k - self.limit
         prev, self.excess = self.excess, max(excess, 0.0)
         if excess <= 0.0:
             return float("inf")
         return last_fuel_kgh - self.gain * (excess - prev) - self.rate * dt * excess
+
+
+class BleedShedder:
+    """The running EGT limit: the bleed the ECU applies is the demand times a share s in [0, 1],
+
+        s' = -k * (EGT - EGT_run)     while EGT > EGT_run          (shed bleed, K over the limit)
+        s' = +restore                 while EGT < EGT_run - band   (give it back slowly)
+
+    so a hot engine closes the load compressor's vanes (less shaft power, less fuel, lower EGT) and
+    holds its speed; with all bleed shed and EGT still over, the EGT trip is the last protection.
+    """
+
+    def __init__(self, e: dict[str, Any]) -> None:
+        self.limit = float(e["egt_limit_run_k"])
+        self.rate = float(e["bleed_shed_rate_per_k_s"])
+        self.restore = float(e["bleed_restore_rate_per_s"])
+        self.band = float(e.get("bleed_restore_band_k", 10.0))
+        self.share = 1.0
+
+    @classmethod
+    def from_type(cls, e: dict[str, Any]) -> "BleedShedder | None":
+        return cls(e) if "egt_limit_run_k" in e else None
+
+    def apply(self, bleed_pct: float, egt_k: float, dt: float) -> float:
+        """The bleed to apply (%) for the demand `bleed_pct` at this EGT reading."""
+        if egt_k > self.limit:
+            self.share = max(0.0, self.share - self.rate * dt * (egt_k - self.limit))
+        elif egt_k < self.limit - self.band:
+            self.share = min(1.0, self.share + self.restore * dt)
+        return bleed_pct * self.share

@@ -43,8 +43,13 @@ def test_same_seed_same_frames_byte_for_byte_and_another_seed_differs():
 
 
 def test_frames_decode_strictly_pass_the_crc_and_count_on_the_dbc_cycle_times():
+    check_frames(run(seed=1), DUR)
+
+
+def check_frames(res, duration_s):
+    """Every frame decodes strictly, re-encodes in range, passes its CRC and counter; each message on its
+    DBC cycle time (a shared check: tests of other APU types use it too)."""
     db = load_database()
-    res = run(seed=1)
     ts = [f.timestamp for f in res.frames]
     assert ts == sorted(ts) and ts[0] == 0.0
     groups = by_id(res.frames)
@@ -53,7 +58,7 @@ def test_frames_decode_strictly_pass_the_crc_and_count_on_the_dbc_cycle_times():
         m = db.get_message_by_name(name)
         frames = groups[m.frame_id]
         period = cycle_time_s(m)
-        assert len(frames) == int(round(DUR / period)) + 1
+        assert len(frames) == int(round(duration_s / period)) + 1
         assert np.allclose(np.diff([f.timestamp for f in frames]), period)
         did = e2e_data_id(m)
         prev = None
