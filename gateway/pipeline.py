@@ -173,6 +173,9 @@ class Pipeline:
         # exactly the vectors the method sees
         self.observers: list = []
         self.log = None                # the shell's McapLog, if any: its health shows in stats and heartbeat
+        # name -> callable() -> dict of the shell's own counters, added to each /gateway/stats record
+        # (the Foxglove live view's serving counts under "foxglove")
+        self.stats_sources: dict = {}
         self.diagnoser.set_comm_ok(False, -math.inf)  # no ECU seen yet: COMM_FAULT until it is complete
         self._comm_next = -math.inf    # comm supervision runs every 10 ms of frame time, not per frame
         self._comm_checked_t = None    # the frame time it last ran at (_update_comm)
@@ -558,10 +561,13 @@ class Pipeline:
         st = self.stats
         if self.log is not None:
             st.log_errors = int(getattr(self.log, "log_errors", 0))
-        return {"t": t, "frames_rx": st.frames_rx, "frames_tx": st.frames_tx, "rates_fps": rates or {},
-                "errors": dict(st.errors), "unknown_ids": st.unknown_ids, "clashes": st.clashes,
-                "dropped": st.dropped, "log_errors": st.log_errors, "vectors": st.vectors, "decoded": st.decoded,
-                "tx_errors": st.tx_errors}
+        rec = {"t": t, "frames_rx": st.frames_rx, "frames_tx": st.frames_tx, "rates_fps": rates or {},
+               "errors": dict(st.errors), "unknown_ids": st.unknown_ids, "clashes": st.clashes,
+               "dropped": st.dropped, "log_errors": st.log_errors, "vectors": st.vectors, "decoded": st.decoded,
+               "tx_errors": st.tx_errors}
+        for name, counts in self.stats_sources.items():
+            rec[name] = counts()
+        return rec
 
     def finish(self) -> None:
         """End of a replay or a run: the run's trend record and a final stats record."""

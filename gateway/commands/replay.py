@@ -8,6 +8,7 @@ from pathlib import Path
 
 from gateway.commands.common import add_common_arguments, load_inputs, open_log
 from gateway.errors import UsageError
+from gateway.liveview.options import add_foxglove_arguments, open_live_view, pace
 from gateway.pipeline import Pipeline
 from gateway.runtime.replay import replay_file
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
@@ -43,6 +44,7 @@ Prints the diagnosis timeline: fault codes raised and cleared, with times, SPN a
 examples:
   apugw replay logs/demo-20261213-140000.mcap --log logs/replayed.mcap
   apugw replay bench.log            # candump -L format
+  apugw replay logs/egt.mcap --foxglove --speed 5   # watch it in Foxglove at 5x
 """
 
     def add_arguments(self, parser):
@@ -55,6 +57,7 @@ examples:
         parser.add_argument("--json", action="store_true", help="print the timeline as JSON lines")
         parser.add_argument("--unit", help="APU serial number: the replay's trend records go into the trend store")
         parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
+        add_foxglove_arguments(parser, pacing=True)
 
     def run(self, args) -> int:
         db, dbc_path, cfg = load_inputs(args)
@@ -65,12 +68,25 @@ examples:
             raise UsageError(f"{src}: no such file")
         if args.log and Path(args.log).resolve() == src.resolve():
             raise UsageError(f"--log {args.log}: would overwrite the file being replayed")
-        log = open_log(args.log, dbc_path, cfg, {"mode": "replay", "source": str(src), "unit": args.unit or ""})
-        timeline = TimelineSink()
-        pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline), ts_source="recorded")
-        pipeline.log = log
+        view = open_live_view(args, db)   # an occupied port is found before the log file is made
         try:
-            res = replay_file(src, pipeline, realtime=args.realtime, include_tx=args.include_tx)
+            log = open_log(args.log, dbc_path, cfg, {"mode": "replay", "source": str(src), "unit": args.unit or ""})
+        except BaseException:
+            if view is not None:
+                view.stop()
+            raise
+        timeline = TimelineSink()
+        pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline,
+                                             view and view.sink), ts_source="recorded")
+        pipeline.log = log
+        if view is not None:
+            pipeline.stats_sources["foxglove"] = view.stats
+            print(f"apugw replay: {view.startup_line()}", file=sys.stderr, flush=True)
+            if args.foxglove_wait and not view.server.wait_for_subscriber(args.foxglove_wait):
+                print(f"apugw replay: no Foxglove client subscribed within {args.foxglove_wait:g} s; replaying",
+                      file=sys.stderr)
+        try:
+            res = replay_file(src, pipeline, speed=pace(args), include_tx=args.include_tx)
         except UsageError:
             if log is not None:
                 log.close()
@@ -80,6 +96,8 @@ examples:
         finally:
             if log is not None:
                 log.close()
+            if view is not None:
+                view.stop()
         for p in res.problems:
             print(f"apugw replay: {p}", file=sys.stderr)
         t0 = res.first_t or 0.0

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from gateway.bus import add_bus_arguments, bus_kwargs, open_bus
 from gateway.commands.common import add_common_arguments, default_log_path, load_inputs, open_log
+from gateway.liveview.options import add_foxglove_arguments, open_live_view
 from gateway.pipeline import Pipeline
 from gateway.runtime.live import StopFlag, run_live, tune_socketcan
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
@@ -25,6 +26,7 @@ examples:
   apugw run -i socketcan -c vcan0
   apugw run -i pcan -c PCAN_USBBUS1 -b 500000 --log logs/bench.mcap
   apugw run -i socketcan -c can0 --listen-only
+  apugw run -i socketcan -c vcan0 --foxglove 8765      # and open ws://127.0.0.1:8765 in Foxglove
 """
 
     def add_arguments(self, parser):
@@ -38,6 +40,7 @@ examples:
                                            "into the trend store (see `apugw trend`)")
         parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
         parser.add_argument("-q", "--quiet", action="store_true", help="no timeline on stdout")
+        add_foxglove_arguments(parser)
 
     def run(self, args) -> int:
         db, dbc_path, cfg = load_inputs(args)
@@ -45,20 +48,30 @@ examples:
             check_unit(args.unit)
         kw = bus_kwargs(args)
         log_path = None if args.no_log else (args.log or default_log_path("run"))
+        view = open_live_view(args, db)  # an occupied port is found before the log and the bus are opened
         # the log first: an unwritable path is found before anything touches the bus
-        log = open_log(log_path, dbc_path, cfg, {"mode": "live", "bus": repr(kw), "unit": args.unit or "",
-                                                 "listen_only": str(args.listen_only)})
+        try:
+            log = open_log(log_path, dbc_path, cfg, {"mode": "live", "bus": repr(kw), "unit": args.unit or "",
+                                                     "listen_only": str(args.listen_only)})
+        except BaseException:
+            if view is not None:
+                view.stop()
+            raise
         try:
             bus = open_bus(**kw)
         except BaseException:
             if log is not None:  # nothing was recorded: leave no empty log behind
                 log.close()
                 Path(log.path).unlink(missing_ok=True)
+            if view is not None:
+                view.stop()
             raise
         timeline = TimelineSink()
-        sink = TeeSink(log if log is not None else NullSink(), timeline)
+        sink = TeeSink(log if log is not None else NullSink(), timeline, view and view.sink)
         pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus")
         pipeline.log = log
+        if view is not None:
+            pipeline.stats_sources["foxglove"] = view.stats
         info = tune_socketcan(bus)
         first = [bus]
 
@@ -86,11 +99,15 @@ examples:
         print(f"apugw run: {kw or 'python-can config'}; log {log_path or 'off'}"
               f"{'; listen-only' if args.listen_only else ''}{'; rcvbuf %s' % info['rcvbuf'] if 'rcvbuf' in info else ''}",
               file=sys.stderr)
+        if view is not None:
+            print(f"apugw run: {view.startup_line()}", file=sys.stderr, flush=True)
         try:
             res = run_live(factory, pipeline, stop, clock=time.time, on_idle=idle, duration_s=args.duration)
         finally:
             if log is not None:
                 log.close()
+            if view is not None:
+                view.stop()
         idle()
         if args.unit:
             source = log_source_key(log_path) if log is not None else f"live:{kw}:{time.time_ns()}"

@@ -176,7 +176,12 @@ def stats() -> dict[str, Any]:
         "clashes": count,
         "dropped": count,
         "log_errors": count,
-    })
+        "foxglove": {"type": "object", "additionalProperties": count,
+                     "description": "only with --foxglove: messages served to subscribed clients, SDK errors, "
+                                    "clients and subscriptions now, the SDK's outbox-full notices (a slow "
+                                    "client losing messages; the SDK does not count the messages it drops)"},
+    }, required=["t", "frames_rx", "frames_tx", "rates_fps", "errors", "unknown_ids", "clashes", "dropped",
+                 "log_errors"])
 
 
 def sim_truth(measured_names: Iterable[str] = MEASURED_NAMES) -> dict[str, Any]:

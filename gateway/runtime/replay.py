@@ -43,8 +43,11 @@ class _Progress:
 
 
 def replay_file(path, pipeline: Pipeline, *, realtime: bool = False, progress: bool | None = None,
-                include_tx: bool = False) -> ReplayResult:
+                include_tx: bool = False, speed: float | None = None) -> ReplayResult:
     """Feed every received frame of `path` to `pipeline` in file order.
+
+    `speed` X paces the frames at X times their recorded timing (`realtime` is speed 1); None or 0:
+    as fast as the CPU allows.
 
     Frames that the file records as transmitted by a gateway (direction tx in an
     MCAP log) are not fed unless `include_tx`: they are the recorded gateway's
@@ -54,14 +57,15 @@ def replay_file(path, pipeline: Pipeline, *, realtime: bool = False, progress: b
     prog = _Progress(sys.stderr.isatty() if progress is None else progress)
     wall0 = time.perf_counter()
     t_first = None
+    speed = speed or (1.0 if realtime else None)
     for msg in read_frames(path, res.problems):
         if not include_tx and getattr(msg, "is_rx", True) is False:
             res.skipped_tx += 1
             continue
-        if realtime:
+        if speed:
             if t_first is None:
                 t_first = msg.timestamp
-            delay = (msg.timestamp - t_first) - (time.perf_counter() - wall0)
+            delay = (msg.timestamp - t_first) / speed - (time.perf_counter() - wall0)
             if delay > 0:
                 time.sleep(delay)
         if res.first_t is None:
