@@ -305,3 +305,58 @@ def test_bad_address_exits_2_before_anything_is_written(faulty_cycle, tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--foxglove 'host:'" in r.stderr
     assert not out.exists()
+
+
+def _served(cmd: list[str], topics: tuple[str, ...]) -> tuple[dict[str, dict], dict[str, list[tuple[int, dict]]], int]:
+    """Run `cmd` (prints the live-view address), subscribe to `topics`, read until the server closes:
+    (advertised channels by topic, topic -> [(log time ns, record)], exit code)."""
+    proc = subprocess.Popen(PY + cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    url = None
+    for line in proc.stderr:
+        m = URL.search(line)
+        if m:
+            url = m.group(1)
+            break
+    assert url, proc.wait(60)
+    got: dict[str, list] = {t: [] for t in topics}
+    try:
+        with ws_client.connect(url, subprotocols=SUBPROTOCOLS, open_timeout=30) as conn:
+            _info, channels = _handshake(conn)
+            conn.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": i, "channelId": channels[t]["id"]} for i, t in enumerate(topics)]}))
+            for frame in conn:
+                if isinstance(frame, bytes):
+                    sub, log_time, payload = _message_data(frame)
+                    got[topics[sub]].append((log_time, json.loads(payload)))
+    finally:
+        rc = proc.wait(300)
+    for t in topics:
+        validator = jsonschema.Draft202012Validator(json.loads(channels[t]["schema"]))
+        for log_time, obj in got[t]:
+            validator.validate(obj)
+            assert log_time == int(obj["t"] * 1e9)
+    return channels, got, rc
+
+
+def test_sim_on_a_bus_serves_its_frames_decoded_and_its_truth(virtual_channel):
+    _channels, got, rc = _served(["sim", "-i", "virtual", "-c", virtual_channel, "--duration", "6",
+                                  "--foxglove", "127.0.0.1:0"], ("/ecu/APU_EngineData1", "/sim/truth"))
+    assert rc == 0
+    assert got["/ecu/APU_EngineData1"] and got["/sim/truth"]
+    # the decoded EGT follows the plant's true EGT (sensor noise and lag, one frame period apart)
+    truth = got["/sim/truth"]
+    for _ns, rec in got["/ecu/APU_EngineData1"][-20:]:
+        near = min(truth, key=lambda x: abs(x[1]["t"] - rec["t"]))[1]
+        assert abs(near["t"] - rec["t"]) < 0.1
+        assert rec["EGT"] == pytest.approx(near["egt"], rel=0.15)
+
+
+def test_demo_serves_truth_beside_the_estimate(tmp_path):
+    out = tmp_path / "demo.mcap"
+    _channels, got, rc = _served(["demo", "--duration", "20", "--speed", "0", "-q", "--log", str(out),
+                                  "--foxglove", "127.0.0.1:0", "--foxglove-wait", "120"],
+                                 ("/sim/truth", "/apu/estimate"))
+    assert rc == 0
+    assert got["/sim/truth"] and got["/apu/estimate"]
+    file_estimates = list(iter_json(out, "/apu/estimate"))
+    assert [r for _ns, r in got["/apu/estimate"]] == file_estimates[:len(got["/apu/estimate"])]

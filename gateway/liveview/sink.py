@@ -85,12 +85,11 @@ class FoxgloveSink:
                 else:
                     rec = live.frame_record(msg, direction, ts_source)
                 self._send(self._frames, t, dumps(rec))
-            if direction == "rx":
-                ecu = self._ecu.get((msg.arbitration_id, msg.is_extended_id))
-                if ecu is not None and ecu[0].has_sinks():
-                    fields = self._decoder.decode_fields((msg.arbitration_id, msg.is_extended_id), msg.data)
-                    values = None if fields is None or fields[3] is not None else fields[1]
-                    self._send(ecu[0], msg.timestamp, dumps(live.ecu_record(msg.timestamp, ecu[1], values)))
+            ecu = self._ecu.get((msg.arbitration_id, msg.is_extended_id))  # (any direction: the bench ECU sends)
+            if ecu is not None and ecu[0].has_sinks():
+                fields = self._decoder.decode_fields((msg.arbitration_id, msg.is_extended_id), msg.data)
+                values = None if fields is None or fields[3] is not None else fields[1]
+                self._send(ecu[0], msg.timestamp, dumps(live.ecu_record(msg.timestamp, ecu[1], values)))
         except Exception:
             self.counts.serve_errors += 1
 

@@ -11,6 +11,7 @@ import can
 from gateway.commands.common import add_common_arguments, default_log_path, load_inputs, open_log
 from gateway.errors import UsageError
 from gateway.evaluation.rmse import rmse_table
+from gateway.liveview.options import add_foxglove_arguments, open_live_view, pace
 from gateway.pipeline import CollectingSink, Pipeline
 from gateway.recording import schemas
 from gateway.runtime.sinks import TeeSink, TimelineSink
@@ -29,6 +30,7 @@ examples:
   apugw demo
   apugw demo --fault oil_pressure_drop --magnitude 60 --seed 7
   apugw demo --fault healthy --realtime
+  apugw demo --foxglove            # watch it in Foxglove at ws://127.0.0.1:8765, in real time
 """
 
     def add_arguments(self, parser):
@@ -42,6 +44,7 @@ examples:
         parser.add_argument("--realtime", action="store_true", help="run at wall-clock speed")
         parser.add_argument("--log", help="MCAP output (default logs/demo-<time>.mcap)")
         parser.add_argument("-q", "--quiet", action="store_true", help="print only the summary")
+        add_foxglove_arguments(parser, pacing=True)
 
     def run(self, args) -> int:
         from sim.scenario import Scenario, ScenarioRun
@@ -55,13 +58,27 @@ examples:
         except (ValueError, TypeError) as exc:
             raise UsageError(str(exc)) from exc
         log_path = args.log or default_log_path("demo")
-        log = open_log(log_path, dbc_path, cfg, {"mode": "demo", "seed": str(args.seed), "fault": args.fault})
-        log.add_channel("/sim/truth", schemas.sim_truth())
-        log.add_channel("/sim/labels", schemas.sim_labels())
+        view = open_live_view(args, db)   # an occupied port is found before the log file is made
+        try:
+            log = open_log(log_path, dbc_path, cfg, {"mode": "demo", "seed": str(args.seed), "fault": args.fault})
+        except BaseException:
+            if view is not None:
+                view.stop()
+            raise
+        sim_out = TeeSink(log, view and view.sink)   # the simulator's own channels: logged (and served)
+        sim_out.add_channel("/sim/truth", schemas.sim_truth())
+        sim_out.add_channel("/sim/labels", schemas.sim_labels())
         timeline = TimelineSink()
         collect = CollectingSink(keep_frames=False, topics={"/apu/measurement", "/apu/estimate"})
-        pipeline = Pipeline(db, cfg, TeeSink(log, timeline, collect), ts_source="bus")
+        pipeline = Pipeline(db, cfg, TeeSink(log, timeline, collect, view and view.sink), ts_source="bus")
         pipeline.log = log
+        speed = pace(args)
+        if view is not None:
+            pipeline.stats_sources["foxglove"] = view.stats
+            print(f"apugw demo: {view.startup_line()}", file=sys.stderr, flush=True)
+            if args.foxglove_wait and not view.server.wait_for_subscriber(args.foxglove_wait):
+                print(f"apugw demo: no Foxglove client subscribed within {args.foxglove_wait:g} s; starting",
+                      file=sys.stderr)
         channel = f"apugw-demo-{os.getpid()}"
         # preserve_timestamps: the frames keep the ECU's (simulated) send time, so the gateway's
         # clock is the ECU's even when the demo runs faster than real time
@@ -75,20 +92,20 @@ examples:
         try:
             run = ScenarioRun(sc)
             labels = run.labels
-            log.json("/sim/labels", labels.get("t", 0.0), labels)
+            sim_out.json("/sim/labels", labels.get("t", 0.0), labels)
             for kind, item in run:
                 if kind == "truth":
                     truth.append(item)
-                    log.json("/sim/truth", item["t"], item)
+                    sim_out.json("/sim/truth", item["t"], item)
                     continue
                 if kind == "labels":
                     labels = item
-                    log.json("/sim/labels", item.get("t", 0.0), item)
+                    sim_out.json("/sim/labels", item.get("t", 0.0), item)
                     continue
-                if args.realtime:
+                if speed:
                     if t_first is None:
                         t_first = item.timestamp
-                    delay = (item.timestamp - t_first) - (time.perf_counter() - wall0)
+                    delay = (item.timestamp - t_first) / speed - (time.perf_counter() - wall0)
                     if delay > 0:
                         time.sleep(delay)
                 ecu.send(item)
@@ -103,6 +120,8 @@ examples:
             ecu.shutdown()
             gw.shutdown()
             log.close()
+            if view is not None:
+                view.stop()
         wall = time.perf_counter() - wall0
         labels = run.labels  # complete (start_complete_s) once the run has been iterated
         self._summary(args, pipeline, timeline, collect, truth, labels, sent, seen_by_ecu, wall, log_path, log)

@@ -11,6 +11,7 @@ from pathlib import Path
 from gateway.bus import add_bus_arguments, bus_kwargs, open_bus
 from gateway.contract import FAULTS, MEASURED_NAMES, default_dbc_path
 from gateway.errors import UsageError
+from gateway.liveview.options import add_foxglove_arguments, open_live_view
 from sim.faults import SENSOR_KINDS
 from sim.scenario import DEFAULT_DURATION_S, Scenario, ScenarioRun, scenario_dict
 
@@ -36,7 +37,8 @@ class SimCommand:
         "its CAN frames to a file (.mcap with /sim/truth and /sim/labels; .log candump, .asc, .blf) or\n"
         "send them onto a python-can bus at wall-clock timing.\n\n"
         "  apugw sim --fault egt_overtemp --magnitude 40 -o logs/egt.mcap\n"
-        "  apugw sim -i socketcan -c vcan0 --duration 60\n")
+        "  apugw sim -i socketcan -c vcan0 --duration 60\n"
+        "  apugw sim -i socketcan -c vcan0 --foxglove 8766   # its frames, decoded signals and truth, live\n")
 
     def add_arguments(self, p: argparse.ArgumentParser) -> None:
         p.add_argument("--fault", choices=("healthy",) + FAULTS, default="healthy", help="fault to inject")
@@ -74,6 +76,7 @@ class SimCommand:
         g.add_argument("--scatter", type=_float("--scatter"), default=1.0, metavar="S",
                        help="cycle-to-cycle scatter of the magnitude, sd in cycles' worth of --rate (default 1)")
         add_bus_arguments(p)
+        add_foxglove_arguments(p)
 
     def _scenario(self, args: argparse.Namespace, t0: float) -> Scenario:
         if args.seed < 0:
@@ -87,6 +90,8 @@ class SimCommand:
                         drop_rate=args.drop_rate, t0=t0, apu_type=args.apu_type)
 
     def run(self, args: argparse.Namespace) -> int:
+        if (args.foxglove is not None or args.foxglove_tls) and (args.output or args.cycles is not None):
+            raise UsageError("--foxglove: only onto a bus (-i INTERFACE -c CHANNEL), not with -o/--cycles")
         if args.cycles is not None or args.degrade is not None or args.rate is not None:
             return self._cycles(args)
         if args.output:
@@ -174,12 +179,23 @@ class SimCommand:
             raise UsageError("give -o FILE, or a bus: -i INTERFACE -c CHANNEL (e.g. -i socketcan -c vcan0)")
         t_wall0 = time.time() if args.t0 is None else args.t0
         sc = self._scenario(args, t_wall0)
-        bus = open_bus(**kw)
+        view = self._live_view(args)
+        try:
+            bus = open_bus(**kw)
+        except BaseException:
+            if view is not None:
+                view.stop()
+            raise
         n = late_max = 0.0
         try:
             start = time.perf_counter()
-            for kind, msg in ScenarioRun(sc, args.dbc):
+            run = ScenarioRun(sc, args.dbc)
+            if view is not None:
+                view.sink.json("/sim/labels", run.labels.get("t", sc.t0), run.labels)
+            for kind, msg in run:
                 if kind != "frame":
+                    if view is not None and kind == "truth":
+                        view.sink.json("/sim/truth", msg["t"], msg)
                     continue
                 # absolute schedule: each frame at start + (its timestamp - t0), never sleep drift
                 due = start + (msg.timestamp - sc.t0)
@@ -194,10 +210,28 @@ class SimCommand:
                 except Exception as exc:  # can.CanError and OS errors: the bus refused the frame
                     raise RuntimeError(f"bus send failed at frame {int(n)} (id 0x{msg.arbitration_id:X}): {exc}") from exc
                 n += 1
+                if view is not None:
+                    view.sink.frame(msg, "tx", "host")
         finally:
             bus.shutdown()
+            if view is not None:
+                view.stop()
         print(f"apugw sim: sent {int(n)} frames, worst lateness {late_max * 1000:.2f} ms", file=sys.stderr)
         return 0
+
+    @staticmethod
+    def _live_view(args: argparse.Namespace):
+        """The live view of the bench ECU (its frames, their decoded signals, /sim/truth), or None."""
+        from gateway.contract import load_database
+        from gateway.recording import schemas
+        if args.foxglove is None and not args.foxglove_tls:
+            return None
+        db = load_database(Path(args.dbc) if args.dbc else default_dbc_path())
+        view = open_live_view(args, db)
+        view.sink.add_channel("/sim/truth", schemas.sim_truth())
+        view.sink.add_channel("/sim/labels", schemas.sim_labels())
+        print(f"apugw sim: {view.startup_line()}", file=sys.stderr, flush=True)
+        return view
 
 
 def _record_mcap(run, path: Path, dbc: str | None, extra_labels: dict | None = None) -> int | None:
