@@ -20,6 +20,11 @@ live_lost_frames      ids) for 30 s (--quick: 5 s) to the live loop with an MCAP
 latency_p99_ms        wall time from sending the frame that completes a measurement vector to the
                       GW_HealthStatus it causes (health-state changes, on the virtual bus), p99; beside
                       the virtual bus's own send->recv latency p99 (virtual_bus_p99_ms).
+foxglove_replay_fps   replay_fps's run with the Foxglove live view teed beside the MCAP log and one
+                      client (another process, bench/foxglove_client.py) subscribed to every channel,
+                      unpaced; beside replay_fps. Skipped without foxglove-sdk and websockets.
+foxglove_latency_p99_ms  latency_p99_ms with the pipeline serving the live view and that client
+                      subscribed to every channel; beside latency_p99_ms.
 """
 
 from __future__ import annotations
@@ -58,7 +63,8 @@ def bench_decode(frames):
     return ours, ref
 
 
-def bench_replay(frames):
+def bench_replay(frames, extra_sink=None, reference: bool = True):
+    """(pipeline frames/s, reference frames/s or None); `extra_sink` is teed beside the MCAP log."""
     from mcap.writer import Writer
     import json
     from gateway.config import load_config
@@ -69,7 +75,11 @@ def bench_replay(frames):
     cfg = load_config()
     with tempfile.TemporaryDirectory() as d:
         log = McapLog(Path(d) / "r.mcap")
-        p = Pipeline(db, cfg, log, ts_source="recorded")
+        if extra_sink is not None:
+            from gateway.runtime.sinks import TeeSink
+            p = Pipeline(db, cfg, TeeSink(log, extra_sink), ts_source="recorded")
+        else:
+            p = Pipeline(db, cfg, log, ts_source="recorded")
         p.log = log
         t0 = time.perf_counter()
         for m in frames:
@@ -77,6 +87,8 @@ def bench_replay(frames):
         p.finish()
         log.close()
         ours = len(frames) / (time.perf_counter() - t0)
+        if not reference:
+            return ours, None
         with open(Path(d) / "b.mcap", "wb") as fh:
             w = Writer(fh)
             w.start()
@@ -154,7 +166,7 @@ def bench_live(duration: float, rate: float = 8000.0):
     return offered, sent, logged
 
 
-def bench_latency(samples: int = 300):
+def bench_latency(samples: int = 300, sink=None):
     """Frame that completes a vector -> the GW_HealthStatus it causes, through the live loop on a virtual bus.
 
     The live loop runs with a long tick so that every GW_HealthStatus is sent from inside the
@@ -175,7 +187,7 @@ def bench_latency(samples: int = 300):
     cfg = load_config()
     frames = _frames(60.0)
     ch = f"bench-lat-{time.time_ns()}"
-    p = Pipeline(db, cfg, NullSink(), ts_source="bus")
+    p = Pipeline(db, cfg, sink if sink is not None else NullSink(), ts_source="bus")
     stop = StopFlag()
     gw_bus = can.Bus(interface="virtual", channel=ch)
     ecu = can.Bus(interface="virtual", channel=ch)
@@ -230,6 +242,7 @@ def run(quick: bool = False) -> list:
     log_s = frames[-1].timestamp - frames[0].timestamp
     offered, sent, logged = bench_live(5.0 if quick else 30.0)
     p99, bus_p99, n = bench_latency(100 if quick else 300)
+    served = _foxglove_figures(loaded, rep, p99, 100 if quick else 300)
     return [
         Figure("decode_fps", dec, "decode_cantools_fps", dec_ref, f"{len(frames):,} ECU frames"),
         Figure("replay_fps", rep, "replay_cantools_log_fps", rep_ref,
@@ -242,4 +255,30 @@ def run(quick: bool = False) -> list:
                f"{sent:,} offered, {logged:,} in the log"),
         Figure("live_lost_frames", float(sent - logged), "live_offered_frames", float(sent), "target 0"),
         Figure("latency_p99_ms", p99, "virtual_bus_p99_ms", bus_p99, f"{n} GW_HealthStatus responses; target <= 2 ms"),
+    ] + served
+
+
+def _foxglove_figures(loaded, rep: float, p99: float, samples: int) -> list:
+    """foxglove_replay_fps beside replay_fps and foxglove_latency_p99_ms beside latency_p99_ms."""
+    try:
+        import foxglove  # noqa: F401
+        import websockets  # noqa: F401
+    except ImportError as exc:
+        print(f"  (foxglove figures skipped: {exc})")
+        return []
+    from bench.foxglove_client import served
+    from gateway.contract import load_database
+    db = load_database()
+    with served(db) as view:
+        fox_rep, _ = bench_replay(loaded, extra_sink=view.sink, reference=False)
+        counts = dict(vars(view.server.counts))
+    with served(db) as lat_view:
+        fox_p99, _bus, n = bench_latency(samples, sink=lat_view.sink)
+    return [
+        Figure("foxglove_replay_fps", fox_rep, "replay_fps", rep,
+               f"the same log served live, one client subscribed to every channel: {counts['served']:,} messages "
+               f"served, {view.received if view.received is not None else '?'} received, "
+               f"{counts['outbox_full_notices']} outbox-full notices"),
+        Figure("foxglove_latency_p99_ms", fox_p99, "latency_p99_ms", p99,
+               f"{n} GW_HealthStatus responses, every record built and served to one client"),
     ]
