@@ -360,3 +360,60 @@ def test_demo_serves_truth_beside_the_estimate(tmp_path):
     assert got["/sim/truth"] and got["/apu/estimate"]
     file_estimates = list(iter_json(out, "/apu/estimate"))
     assert [r for _ns, r in got["/apu/estimate"]] == file_estimates[:len(got["/apu/estimate"])]
+
+
+def test_run_serves_its_stats_with_the_serving_counts(virtual_channel):
+    _channels, got, rc = _served(["run", "-i", "virtual", "-c", virtual_channel, "--duration", "4", "--no-log",
+                                  "-q", "--foxglove", "127.0.0.1:0"], ("/gateway/stats",))
+    assert rc == 0
+    stats = [rec for _ns, rec in got["/gateway/stats"]]
+    assert stats, "no /gateway/stats over the socket"
+    assert stats[-1]["foxglove"]["subscriptions"] == 1 and stats[-1]["foxglove"]["clients"] == 1
+
+
+@pytest.fixture(scope="module")
+def tls_pair(tmp_path_factory) -> tuple[Path, Path]:
+    """A self-signed certificate for 127.0.0.1 and its PKCS#8 key, made with openssl."""
+    import shutil
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    d = tmp_path_factory.mktemp("tls")
+    cert, key = d / "cert.pem", d / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                    "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "2", "-subj", "/CN=127.0.0.1",
+                    "-addext", "subjectAltName=IP:127.0.0.1"], check=True, capture_output=True, timeout=60)
+    return cert, key
+
+
+def test_tls_serves_wss_only(faulty_cycle, tls_pair, tmp_path):
+    import ssl
+    cert, key = tls_pair
+    proc, url = _start_served_replay(faulty_cycle, tmp_path / "tls.mcap", "--speed", "0",
+                                     "--foxglove-tls", str(cert), str(key))
+    try:
+        assert url.startswith("wss://")
+        plain = url.replace("wss://", "ws://")
+        with pytest.raises(Exception):   # the server speaks TLS only: a plain handshake fails
+            ws_client.connect(plain, subprotocols=SUBPROTOCOLS, open_timeout=10).close()
+        ctx = ssl.create_default_context(cafile=str(cert))
+        with ws_client.connect(url, ssl=ctx, subprotocols=SUBPROTOCOLS, open_timeout=30) as conn:
+            info, channels = _handshake(conn)
+            assert info["op"] == "serverInfo" and "/apu/health" in channels
+            conn.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": 1, "channelId": channels["/apu/posterior"]["id"]}]}))
+            sub, _t, payload = _message_data(next(f for f in conn if isinstance(f, bytes)))
+            assert sub == 1 and "map" in json.loads(payload)
+    finally:
+        rc = proc.wait(300)
+    assert rc == 0
+
+
+def test_tls_needs_pem_files(faulty_cycle, tmp_path):
+    bad = tmp_path / "not.pem"
+    bad.write_text("hello")
+    r = subprocess.run(PY + ["replay", str(faulty_cycle), "--foxglove", "0", "--foxglove-tls", str(bad), str(bad)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "not PEM" in r.stderr
+    r = subprocess.run(PY + ["replay", str(faulty_cycle), "--foxglove-tls", str(bad), str(bad)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "only with --foxglove" in r.stderr
