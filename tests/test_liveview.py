@@ -417,3 +417,15 @@ def test_tls_needs_pem_files(faulty_cycle, tmp_path):
     r = subprocess.run(PY + ["replay", str(faulty_cycle), "--foxglove-tls", str(bad), str(bad)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "only with --foxglove" in r.stderr
+
+
+@pytest.mark.parametrize("cmd, options", [("run", ["--foxglove", "--foxglove-tls"]),
+                                          ("replay", ["--foxglove", "--foxglove-tls", "--speed", "--foxglove-wait"]),
+                                          ("demo", ["--foxglove", "--foxglove-tls", "--speed", "--foxglove-wait"]),
+                                          ("sim", ["--foxglove", "--foxglove-tls"])])
+def test_help_documents_the_live_view_options(cmd, options):
+    r = subprocess.run(PY + [cmd, "--help"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0
+    words = set(r.stdout.replace(",", " ").replace("[", " ").replace("]", " ").split())
+    assert not [o for o in options if o not in words]
+    assert "apu-gateway[foxglove]" in r.stdout
