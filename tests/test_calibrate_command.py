@@ -56,3 +56,17 @@ def test_calibrate_refuses_a_missing_file_and_a_bad_hold_out(logs, tmp_path, cap
     assert main(["calibrate", *logs[:3], str(tmp_path / "nope.mcap")]) == 2
     assert "nope.mcap: no such file" in capsys.readouterr().err
     assert main(["calibrate", *logs[:3], "--hold-out", "-1"]) == 2
+
+
+def test_a_log_far_outside_the_others_is_refused_and_a_close_one_is_not():
+    import numpy as np
+
+    from gateway.calibration.reference_fit import unit_offset_outliers
+    rng = np.random.default_rng(1)
+    d = rng.normal(scale=0.2, size=(8, 7))
+    assert unit_offset_outliers(d) == []
+    d[3, 1] = 3.0                                  # an oil offset of 3 scales (a drop the size of 84 kPa)
+    assert [(i, j) for i, j, _ in unit_offset_outliers(d)] == [(3, 1)]
+    tiny = rng.normal(scale=0.001, size=(8, 7))
+    tiny[2, 5] = 0.05                              # many spreads out, but far below one scale: healthy
+    assert unit_offset_outliers(tiny) == []

@@ -208,18 +208,21 @@ def fit_healthy_sigma(logs: list[LogSamples], quantile: float = 0.2, floor_sigma
     return np.maximum(sigma * inflation(len(logs), quantile), floor_sigma)
 
 
-def unit_offset_outliers(d: np.ndarray, z_max: float = 5.0) -> list[tuple[int, int, float]]:
+def unit_offset_outliers(d: np.ndarray, z_max: float = 5.0, min_units: float = 1.0) -> list[tuple[int, int, float]]:
     """(log, component, z) where a log's mean steady deviation is more than z_max spreads of the
-    other logs from their mean (leave one out): that log does not look like a healthy unit of the type."""
+    other logs from their mean (leave one out) and more than min_units signature units (the smallest
+    fault worth reporting) away: that log does not look like a healthy unit of the type. Needs 5 logs
+    (the spread of fewer says little)."""
     out = []
     n = len(d)
-    if n < 4:
+    if n < 5:
         return out
     for i in range(n):
         others = np.delete(d, i, axis=0)
         sd = np.std(others, axis=0, ddof=1) * inflation(n - 1)
-        z = np.abs(d[i] - others.mean(axis=0)) / np.maximum(sd, 1e-9)
-        for j in np.flatnonzero(z > z_max):
+        gap = np.abs(d[i] - others.mean(axis=0))
+        z = gap / np.maximum(sd, 1e-9)
+        for j in np.flatnonzero((z > z_max) & (gap > min_units)):
             if j != I_ACCEL:
                 out.append((i, int(j), float(z[j])))
     return out
