@@ -164,6 +164,7 @@ class Pipeline:
         self.last_good: dict[str, float] = {}
         self.comm_ok = False          # no ECU seen yet
         self.now = -math.inf
+        self._frame_t = -math.inf     # the latest frame time (self.now also moves with live ticks)
         self.last_step = None          # latest DiagnosisStep
         self.health_state = "COMM_FAULT"
         self.dm1_codes: tuple = ()
@@ -243,10 +244,15 @@ class Pipeline:
                 now = self.now
         if time_ok:
             self._epoch_candidate = None
-            if t < now - 1e-3:
+            # backwards from the frames before it: live, `now` may be a tick's host clock, ahead of
+            # frames stamped earlier that were still queued in the socket
+            if t < self._frame_t - 1e-3:
                 st.errors["timestamp_backwards"] += 1
-            elif t > now:
-                self.now = now = t
+            else:
+                if t > self._frame_t:
+                    self._frame_t = t
+                if t > now:
+                    self.now = now = t
         if msg.is_error_frame:
             st.errors["error_frame"] += 1
             return self._schedule(now)
@@ -299,7 +305,7 @@ class Pipeline:
     def _new_time_base(self, t: float) -> None:
         """Frame time jumped and the jump was confirmed: restart everything that is timed by it."""
         self.event(t, "time_base", f"frame time jumped from {self.now:.3f} s to {t:.3f} s; timing restarted")
-        self.now = t
+        self.now = self._frame_t = t
         self.assembler.restart_clock()
         self.last_good.clear()
         self.next_due = {k: None for k in self.periods}
