@@ -6,7 +6,9 @@
 `canplayer` plays the bench ECU's traffic; `apugw run -i socketcan -c vcan0 --listen-only` logs
 and diagnoses, `candump -L` records, both at once. load_vcan_lost = frames offered minus frames
 in the gateway's log; load_vcan_candump_lost = the same for candump's record; the gateway's
-socket drop counter (SO_MEMINFO) is in its /gateway/stats. Inside the user-mode guest every
+socket drop counter (SO_RXQ_OVFL / SO_MEMINFO) is in its /gateway/stats. load_vcan_hog_lost and
+load_vcan_hog_candump_lost: the same run again with one busy process (a CPU-bound loop) beside
+them, started before the load and stopped after it. Inside the user-mode guest every
 system call is several times slower than on a real kernel, so only the comparison means
 anything. Where there is no vcan0 the figures are NaN with a note.
 """
@@ -41,14 +43,16 @@ def _have_vcan() -> bool:
         return False
 
 
-def run(quick: bool = False) -> list:
-    if not _have_vcan():
-        note = f"no {IFACE} here: run through ../shared/vcan/vcan-uml.sh"
-        return [Figure("load_vcan_lost", math.nan, "load_vcan_candump_lost", math.nan, note)]
+def _hog() -> subprocess.Popen:
+    """One busy process (a CPU-bound loop) beside the gateway and candump."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def _measure(duration: float, hog: bool) -> dict:
+    """One run: the ECU's cycle by canplayer and cangen's load at once; what the gateway and candump kept."""
     from gateway.recording.reader import iter_frames, iter_json
     from sim.scenario import Scenario, run_scenario
     import can
-    duration = 5.0 if quick else 15.0
     n_gen = int(duration * 8000)
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
@@ -64,25 +68,45 @@ def run(quick: bool = False) -> list:
         dump_path = d / "candump.log"
         dump = subprocess.Popen(["candump", "-L", IFACE], stdout=dump_path.open("w"), stderr=subprocess.DEVNULL)
         time.sleep(6.0)  # the gateway's imports (slow in the guest) and its socket
+        busy = _hog() if hog else None
         t0 = time.monotonic()
         player = subprocess.Popen(["canplayer", "-I", str(rec), f"{IFACE}=vcan0"], stderr=subprocess.DEVNULL)
         gen = subprocess.run(["cangen", IFACE, "-g", "0.125", "-I", "6A0", "-L", "8", "-D", "i", "-n", str(n_gen)],
                              capture_output=True, text=True)
         player.wait(timeout=duration + 60)
         offered_s = time.monotonic() - t0
+        if busy is not None:
+            busy.kill()
+            busy.wait()
         time.sleep(2.0)  # let both drain what is queued
         dump.terminate()
         dump.wait(5)
         gw.send_signal(signal.SIGTERM)  # closes its log properly
         err = gw.communicate(timeout=120)[1]
-        offered = n_gen + len(ecu)
         logged = sum(1 for _m, dr in iter_frames(log) if dr == "rx")
         dumped = sum(1 for line in dump_path.read_text().splitlines() if line.startswith("("))
         stats = list(iter_json(log, "/gateway/stats"))
-        drops = stats[-1].get("dropped") if stats else None
-    rate = n_gen / offered_s if offered_s > 0 else math.nan
-    note = (f"{offered:,} offered at ~{rate:,.0f} frames/s (cangen rc {gen.returncode}); gateway logged {logged:,}, "
-            f"kernel drops on its socket {drops}; candump recorded {dumped:,}")
-    if gw.returncode not in (0, None):
-        note += f"; apugw run exit {gw.returncode}: {err[-300:]}"
-    return [Figure("load_vcan_lost", float(offered - logged), "load_vcan_candump_lost", float(offered - dumped), note)]
+    return {"offered": n_gen + len(ecu), "rate": n_gen / offered_s if offered_s > 0 else math.nan,
+            "gen_rc": gen.returncode, "logged": logged, "dumped": dumped, "gw_rc": gw.returncode, "err": err,
+            "drops": stats[-1].get("dropped") if stats else None,
+            "errors": stats[-1].get("errors") if stats else None}
+
+
+def _figures(prefix: str, r: dict, what: str) -> Figure:
+    note = (f"{what}: {r['offered']:,} offered at ~{r['rate']:,.0f} frames/s (cangen rc {r['gen_rc']}); gateway "
+            f"logged {r['logged']:,}, kernel drops on its socket {r['drops']}, frame errors {r['errors']}; "
+            f"candump recorded {r['dumped']:,}")
+    if r["gw_rc"] not in (0, None):
+        note += f"; apugw run exit {r['gw_rc']}: {r['err'][-300:]}"
+    return Figure(f"{prefix}_lost", float(r["offered"] - r["logged"]),
+                  f"{prefix}_candump_lost", float(r["offered"] - r["dumped"]), note)
+
+
+def run(quick: bool = False) -> list:
+    if not _have_vcan():
+        note = f"no {IFACE} here: run through ../shared/vcan/vcan-uml.sh"
+        return [Figure("load_vcan_lost", math.nan, "load_vcan_candump_lost", math.nan, note),
+                Figure("load_vcan_hog_lost", math.nan, "load_vcan_hog_candump_lost", math.nan, note)]
+    duration = 5.0 if quick else 15.0
+    return [_figures("load_vcan", _measure(duration, hog=False), "alone"),
+            _figures("load_vcan_hog", _measure(duration, hog=True), "with a busy process beside them")]

@@ -1,7 +1,8 @@
 """The live gateway: a python-can bus, the pipeline, the log, until stopped.
 
-The loop is single-threaded: recv with a short timeout, hand the frame (or the
-passing of time) to the pipeline, send what it returns. SIGINT and SIGTERM set a
+The loop is single-threaded: receive what is queued (in batches where the bus allows,
+gateway.runtime.receive) with a short timeout, hand each frame (or, when the bus is quiet,
+the passing of time) to the pipeline, send what it returns. SIGINT and SIGTERM set a
 flag; the loop ends and the log is closed properly. A bus that fails (interface
 down, bus-off, socket error) is reported as COMM_FAULT through the pipeline's
 comm supervision, logged as a gap event, and reopened with exponential backoff.
@@ -23,8 +24,8 @@ from typing import Callable
 import can
 
 from gateway.pipeline import Pipeline
+from gateway.runtime.receive import SO_MEMINFO, kernel_drops, open_receiver  # noqa: F401 (SO_MEMINFO: re-exported)
 
-SO_MEMINFO = 55   # linux/socket.h: u32[9] socket memory info; index 8 (SK_MEMINFO_DROPS) counts drops
 
 
 @dataclass
@@ -34,6 +35,7 @@ class LiveResult:
     reconnects: int = 0
     wall_s: float = 0.0
     kernel_drops: int | None = None
+    receiver: str = ""        # how frames were received: "recvmmsg" (batches) or "python-can recv"
 
 
 class StopFlag:
@@ -60,8 +62,8 @@ class StopFlag:
 def tune_socketcan(bus: can.BusABC, rcvbuf_bytes: int = 4 * 1024 * 1024) -> dict:
     """Enlarge a socketcan socket's receive buffer (8,000 frames/s for seconds, not the default ~35 ms).
 
-    The kernel's count of frames dropped for a full buffer is read with `kernel_drops` (SO_MEMINFO),
-    not with SO_RXQ_OVFL ancillary data: python-can's recvmsg asks for exactly one ancillary field.
+    The kernel's count of frames dropped for a full buffer comes with the frames (SO_RXQ_OVFL, see
+    gateway.runtime.receive) where the batch reader is used, else it is read with SO_MEMINFO.
     """
     info: dict = {}
     sock = getattr(bus, "socket", None)
@@ -81,100 +83,125 @@ def tune_socketcan(bus: can.BusABC, rcvbuf_bytes: int = 4 * 1024 * 1024) -> dict
     return info
 
 
-def kernel_drops(bus: can.BusABC) -> int | None:
-    """Frames the kernel dropped on this socket (receive buffer full), or None where it cannot tell."""
-    sock = getattr(bus, "socket", None)
-    if not isinstance(sock, socket.socket):
-        return None
-    try:
-        raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, 36)
-    except OSError:
-        return None
-    if len(raw) < 36:
-        return None
-    return struct.unpack("9I", raw[:36])[8]
-
-
 def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopFlag, *,
              clock: Callable[[], float] = time.time, tick_s: float = 0.02, max_backoff_s: float = 5.0,
-             on_idle: Callable[[], None] | None = None, duration_s: float | None = None) -> LiveResult:
-    """Run until `stop.stop` (or `duration_s` of wall time). `clock` must be the clock of the bus's timestamps."""
-    res = LiveResult()
-    wall0 = time.monotonic()
-    bus = open_bus()
-    backoff = 0.1
-    last_tick = clock()
-    drops_base = 0            # drops of the sockets closed by reconnects
-    drops0 = kernel_drops(bus) or 0
-    next_drops = time.monotonic() + 0.5
+             on_idle: Callable[[], None] | None = None, duration_s: float | None = None,
+             batch: int = 64) -> LiveResult:
+    """Run until `stop.stop` (or `duration_s` of wall time). `clock` must be the clock of the bus's timestamps.
 
-    tx_lost = False           # the bus was lost and no transmit has succeeded since
+    batch: frames taken per receive where the bus allows it (gateway.runtime.receive); 1 gives
+    python-can's recv, one frame per call.
+    """
+    return LiveLoop(open_bus, pipeline, stop, clock=clock, tick_s=tick_s, max_backoff_s=max_backoff_s,
+                    on_idle=on_idle, duration_s=duration_s, batch=batch).run()
 
-    def reconnect(what: str, exc: Exception) -> bool:
-        """The bus failed: log it, reopen it (with backoff); False when stopped meanwhile."""
-        nonlocal bus, drops_base, drops0, tx_lost
-        tx_lost = True            # while the interface stays down, its transmit errors are only counted
-        pipeline.event(clock(), "bus_error", f"{what} failed: {exc}; reconnecting")
-        res.reconnects += 1
-        drops_base = pipeline.stats.dropped
-        bus = _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s)
-        if bus is None:
-            return False
-        drops0 = kernel_drops(bus) or 0
-        return True
 
-    try:
-        while not stop.stop:
-            if duration_s is not None and time.monotonic() - wall0 >= duration_s:
-                break
-            try:
-                msg = bus.recv(timeout=tick_s)
-            except (can.CanError, OSError) as exc:
-                if not reconnect("receive", exc):
-                    break
-                continue
-            if time.monotonic() >= next_drops:
-                d = kernel_drops(bus)
-                if d is not None:
-                    pipeline.stats.dropped = drops_base + d - drops0
-                    res.kernel_drops = pipeline.stats.dropped
-                next_drops = time.monotonic() + 0.5
-            if msg is None:
-                out = pipeline.tick(clock())
-                last_tick = clock()
-                if on_idle:
-                    on_idle()
-            else:
-                res.frames += 1
-                out = pipeline.on_frame(msg)
-                now = clock()
-                if now - last_tick >= tick_s:
-                    # frames keep coming but time must still pass for the periodic frames
-                    out = out + pipeline.tick(now)
-                    last_tick = now
-            lost = None
-            for f in out:
-                try:
-                    bus.send(f)
-                    res.sent += 1
-                    tx_lost = False
-                except (can.CanError, OSError) as exc:
-                    pipeline.stats.tx_errors += 1
-                    if not tx_lost and _interface_down(exc):
-                        lost = exc
-                        break
-            # The kernel reports an interface going down once per socket, to the first call on it: when
-            # that is a send, the next receive sees nothing wrong, so the send's failure is the bus's
-            if lost is not None and not reconnect("transmit", lost):
-                break
-    finally:
+class LiveLoop:
+    """The receive-process-transmit loop of run_live.
+
+    Time passes as the frames say while they come: the pipeline schedules its periodic work at
+    each frame's time in on_frame. `clock` is read only after the bus was quiet for tick_s, to
+    notice a silent ECU; the host's clock is never handed to the pipeline while frames stamped
+    earlier may still wait in the socket (it counted them as timestamp_backwards). The system calls
+    are per batch of received frames, not per frame: the receive and one monotonic clock read
+    (for duration_s and the drop counter, which is refreshed at most every 0.5 s).
+    """
+
+    DROPS_PERIOD_S = 0.5
+
+    def __init__(self, open_bus, pipeline: Pipeline, stop: StopFlag, *, clock, tick_s, max_backoff_s,
+                 on_idle, duration_s, batch):
+        self.open_bus, self.pipeline, self.stop, self.clock = open_bus, pipeline, stop, clock
+        self.tick_s, self.max_backoff_s, self.on_idle, self.duration_s = tick_s, max_backoff_s, on_idle, duration_s
+        self.batch = batch
+        self.res = LiveResult()
+        self.tx_lost = False          # the bus was lost and no transmit has succeeded since
+        self.drops_base = 0           # drops of the sockets closed by reconnects
+
+    def _attach(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.receiver = open_receiver(bus, self.batch)
+        self.res.receiver = self.receiver.kind
+        self.drops0 = self.receiver.kernel_drops() or 0
+
+    def _update_drops(self, d: int | None) -> None:
+        if d is not None:
+            self.pipeline.stats.dropped = self.drops_base + d - self.drops0
+            self.res.kernel_drops = self.pipeline.stats.dropped
+
+    def run(self) -> LiveResult:
+        wall0 = time.monotonic()
+        self._attach(self.open_bus())
+        next_drops = wall0 + self.DROPS_PERIOD_S
+        pipeline = self.pipeline
         try:
-            bus.shutdown()
+            while not self.stop.stop:
+                mono = time.monotonic()
+                if self.duration_s is not None and mono - wall0 >= self.duration_s:
+                    break
+                try:
+                    frames = self.receiver.receive(self.tick_s)
+                except (can.CanError, OSError) as exc:
+                    if not self._reconnect("receive", exc):
+                        break
+                    continue
+                if mono >= next_drops:
+                    self._update_drops(self.receiver.kernel_drops())
+                    next_drops = mono + self.DROPS_PERIOD_S
+                if not frames:
+                    lost = self._transmit(pipeline.tick(self.clock()))
+                    if self.on_idle:
+                        self.on_idle()
+                else:
+                    self.res.frames += len(frames)
+                    lost = None
+                    for msg in frames:
+                        out = pipeline.on_frame(msg)
+                        if out and (exc := self._transmit(out)) is not None and lost is None:
+                            lost = exc            # the rest of the batch is still processed and logged;
+                            self.tx_lost = True   # its transmit errors are only counted
+                # The kernel reports an interface going down once per socket, to the first call on it: when
+                # that is a send, the next receive sees nothing wrong, so the send's failure is the bus's
+                if lost is not None and not self._reconnect("transmit", lost):
+                    break
+        finally:
+            self._close()
+        self.res.wall_s = time.monotonic() - wall0
+        return self.res
+
+    def _close(self) -> None:
+        exact = kernel_drops(self.bus)            # the final count, exact (one system call)
+        self._update_drops(exact if exact is not None else self.receiver.kernel_drops())
+        try:
+            self.bus.shutdown()
         except Exception:
             pass
-        pipeline.finish()
-    res.wall_s = time.monotonic() - wall0
-    return res
+        self.pipeline.finish()
+
+    def _transmit(self, out: list[can.Message]) -> Exception | None:
+        """Send the pipeline's frames; the error that says the interface is gone, else None."""
+        for f in out:
+            try:
+                self.bus.send(f)
+                self.res.sent += 1
+                self.tx_lost = False
+            except (can.CanError, OSError) as exc:
+                self.pipeline.stats.tx_errors += 1
+                if not self.tx_lost and _interface_down(exc):
+                    return exc
+        return None
+
+    def _reconnect(self, what: str, exc: Exception) -> bool:
+        """The bus failed: log it, reopen it (with backoff); False when stopped meanwhile."""
+        self.tx_lost = True       # while the interface stays down, its transmit errors are only counted
+        self.pipeline.event(self.clock(), "bus_error", f"{what} failed: {exc}; reconnecting")
+        self.res.reconnects += 1
+        self.drops_base = self.pipeline.stats.dropped
+        bus = _reopen(self.bus, self.open_bus, self.pipeline, self.stop, self.clock, 0.1, self.max_backoff_s)
+        if bus is None:
+            return False
+        self._attach(bus)
+        return True
 
 
 _DOWN_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)
