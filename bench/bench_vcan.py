@@ -43,6 +43,34 @@ def _have_vcan() -> bool:
         return False
 
 
+def _receivers() -> int:
+    """Raw sockets bound to IFACE (/proc/net/can/rcvlist_all)."""
+    try:
+        text = Path("/proc/net/can/rcvlist_all").read_text()
+    except OSError:
+        return 0
+    return sum(1 for line in text.splitlines() if line.split()[:1] == [IFACE] and line.rstrip().endswith("raw"))
+
+
+def _wait_bound(n: int, gw: subprocess.Popen, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while _receivers() < n and time.monotonic() < deadline and gw.poll() is None:
+        time.sleep(0.1)
+
+
+def _wait_drained(log: Path, quiet_s: float = 3.0, timeout_s: float = 120.0) -> None:
+    """Until the gateway's log stops growing for quiet_s (it flushes every second while frames come)."""
+    deadline = time.monotonic() + timeout_s
+    size, since = -1, time.monotonic()
+    while time.monotonic() < deadline:
+        now_size = log.stat().st_size if log.exists() else 0
+        if now_size != size:
+            size, since = now_size, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+        time.sleep(0.2)
+
+
 def _hog() -> subprocess.Popen:
     """One busy process (a CPU-bound loop) beside the gateway and candump."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
@@ -67,7 +95,8 @@ def _measure(duration: float, hog: bool) -> dict:
                               stderr=subprocess.PIPE, text=True)
         dump_path = d / "candump.log"
         dump = subprocess.Popen(["candump", "-L", IFACE], stdout=dump_path.open("w"), stderr=subprocess.DEVNULL)
-        time.sleep(6.0)  # the gateway's imports (slow in the guest) and its socket
+        _wait_bound(2, gw)  # the gateway's imports are slow in a loaded guest: wait for its socket and candump's
+        time.sleep(0.5)
         busy = _hog() if hog else None
         t0 = time.monotonic()
         player = subprocess.Popen(["canplayer", "-I", str(rec), f"{IFACE}=vcan0"], stderr=subprocess.DEVNULL)
@@ -78,7 +107,7 @@ def _measure(duration: float, hog: bool) -> dict:
         if busy is not None:
             busy.kill()
             busy.wait()
-        time.sleep(2.0)  # let both drain what is queued
+        _wait_drained(log)  # let both drain what is queued (the same wait for both)
         dump.terminate()
         dump.wait(5)
         gw.send_signal(signal.SIGTERM)  # closes its log properly

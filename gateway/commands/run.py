@@ -50,6 +50,7 @@ examples:
                                                  "listen_only": str(args.listen_only)})
         try:
             bus = open_bus(**kw)
+            info = tune_socketcan(bus)   # at once: frames queue from here on while the pipeline is built
         except BaseException:
             if log is not None:  # nothing was recorded: leave no empty log behind
                 log.close()
@@ -59,7 +60,6 @@ examples:
         sink = TeeSink(log if log is not None else NullSink(), timeline)
         pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus")
         pipeline.log = log
-        info = tune_socketcan(bus)
         first = [bus]
 
         def factory():
@@ -99,7 +99,8 @@ examples:
             print(f"apugw run: {n} trend record(s) of unit {args.unit} stored", file=sys.stderr)
         st = pipeline.stats
         print(f"apugw run: {st.frames_rx} frames received, {st.frames_tx} sent, {st.error_total()} frame errors, "
-              f"{st.clashes} id clashes, {res.reconnects} reconnects; health {pipeline.health_state}", file=sys.stderr)
+              f"{st.clashes} id clashes, {res.reconnects} reconnects, {st.dropped} dropped by the kernel "
+              f"(received by {res.receiver}); health {pipeline.health_state}", file=sys.stderr)
         if log is not None and log.error:
             print(f"apugw run: the log could not be written completely: {log.error}", file=sys.stderr)
             return 1

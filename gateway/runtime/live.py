@@ -122,11 +122,10 @@ class LiveLoop:
         self.bus = bus
         self.receiver = open_receiver(bus, self.batch)
         self.res.receiver = self.receiver.kind
-        self.drops0 = self.receiver.kernel_drops() or 0
 
     def _update_drops(self, d: int | None) -> None:
         if d is not None:
-            self.pipeline.stats.dropped = self.drops_base + d - self.drops0
+            self.pipeline.stats.dropped = self.drops_base + d     # (a new socket counts from 0)
             self.res.kernel_drops = self.pipeline.stats.dropped
 
     def run(self) -> LiveResult:

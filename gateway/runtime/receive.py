@@ -21,7 +21,6 @@
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import errno
 import math
 import os
@@ -95,7 +94,7 @@ def _libc_recvmmsg():
     if not hasattr(socket, "AF_CAN"):
         return None
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        libc = ctypes.CDLL(None, use_errno=True)   # the process's own symbols, libc's among them
         fn = libc.recvmmsg
     except (OSError, AttributeError):
         return None
