@@ -31,6 +31,7 @@ sys.path.insert(0, str(REPO))
 
 from bench.figure import Figure  # noqa: E402 (after the path is set)
 IFACE = os.environ.get("APUGW_VCAN_IFACE", "vcan0")
+GAP_MS = os.environ.get("APUGW_VCAN_GAP_MS", "0.125")   # cangen -g: 0.125 ms is 8,000 frames/s; 0: back to back
 
 
 def _have_vcan() -> bool:
@@ -100,7 +101,7 @@ def _measure(duration: float, hog: bool) -> dict:
         busy = _hog() if hog else None
         t0 = time.monotonic()
         player = subprocess.Popen(["canplayer", "-I", str(rec), f"{IFACE}=vcan0"], stderr=subprocess.DEVNULL)
-        gen = subprocess.run(["cangen", IFACE, "-g", "0.125", "-I", "6A0", "-L", "8", "-D", "i", "-n", str(n_gen)],
+        gen = subprocess.run(["cangen", IFACE, "-g", GAP_MS, "-I", "6A0", "-L", "8", "-D", "i", "-n", str(n_gen)],
                              capture_output=True, text=True)
         player.wait(timeout=duration + 60)
         offered_s = time.monotonic() - t0
@@ -122,7 +123,7 @@ def _measure(duration: float, hog: bool) -> dict:
 
 
 def _figures(prefix: str, r: dict, what: str) -> Figure:
-    note = (f"{what}: {r['offered']:,} offered at ~{r['rate']:,.0f} frames/s (cangen rc {r['gen_rc']}); gateway "
+    note = (f"{what}: {r['offered']:,} offered at ~{r['rate']:,.0f} frames/s (cangen -g {GAP_MS}, rc {r['gen_rc']}); gateway "
             f"logged {r['logged']:,}, kernel drops on its socket {r['drops']}, frame errors {r['errors']}; "
             f"candump recorded {r['dumped']:,}")
     if r["gw_rc"] not in (0, None):

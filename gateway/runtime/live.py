@@ -16,7 +16,6 @@ from __future__ import annotations
 import errno
 import signal
 import socket
-import struct
 import time
 from dataclasses import dataclass
 from typing import Callable
