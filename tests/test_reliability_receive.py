@@ -102,3 +102,41 @@ def test_the_ancillary_data_gives_the_timestamp_and_the_drop_counter_in_any_orde
     assert drops is None                          # the kernel adds the counter only once it is non-zero
     t, drops = parse_control(memoryview(b""), 0, 0)
     assert math.isnan(t) and drops is None        # no timestamp: NaN, counted by the pipeline, still logged
+
+
+def test_records_written_while_the_log_is_held_read_back_and_a_close_inside_waits(tmp_path):
+    log = McapLog(tmp_path / "held.mcap")
+    log.add_channel("/x", {"type": "object"})
+    t0 = 1000.0
+    with log.held():
+        for k in range(100):
+            log.frame(can.Message(timestamp=t0 + k * 1e-3, arbitration_id=0x100 + k, data=bytes([k]),
+                                  is_extended_id=False))
+        log.json("/x", t0 + 0.2, {"k": 1})
+        with log.held():                          # nested on the same thread: no self-deadlock
+            log.flush()
+        log.close()                               # (as from a signal handler): deferred to the batch's end
+        assert not log.closed
+        log.frame(can.Message(timestamp=t0 + 0.3, arbitration_id=0x7FF, data=b"\xff", is_extended_id=False))
+    assert log.closed
+    frames = [m for m, d in iter_frames(tmp_path / "held.mcap")]
+    assert [m.arbitration_id for m in frames] == [0x100 + k for k in range(100)] + [0x7FF]
+    assert [bytes(m.data) for m in frames[:100]] == [bytes([k]) for k in range(100)]
+    assert list(iter_json(tmp_path / "held.mcap", "/x")) == [{"t": t0 + 0.2, "k": 1}]
+
+
+def test_another_thread_writes_after_the_held_batch(tmp_path):
+    log = McapLog(tmp_path / "order.mcap")
+    order = []
+    other = threading.Thread(target=lambda: (log.frame(can.Message(timestamp=2000.5, arbitration_id=0x2,
+                                                                   is_extended_id=False)), order.append("other")))
+    with log.held():
+        other.start()
+        other.join(0.2)                           # it waits for the lock the batch holds
+        for k in range(10):
+            log.frame(can.Message(timestamp=2000.0 + k * 1e-3, arbitration_id=0x1, is_extended_id=False))
+        order.append("batch")
+    other.join(5)
+    log.close()
+    assert order == ["batch", "other"]
+    assert [m.arbitration_id for m, _d in iter_frames(tmp_path / "order.mcap")] == [0x1] * 10 + [0x2]

@@ -23,6 +23,7 @@ first error (path and errno text), and the caller carries on serving the bus.
 
 from __future__ import annotations
 
+import contextlib
 import json as _json
 import math
 import os
@@ -51,6 +52,7 @@ DBC_ATTACHMENT = "apu.dbc"
 DBC_MEDIA_TYPE = "application/x-dbc"
 
 _NS = 1_000_000_000
+_NO_LOCK = contextlib.nullcontext()
 _B = ("false", "true")
 _DIRECTIONS = ("rx", "tx")
 _TS_SOURCES = ("bus", "recorded", "host")
@@ -265,6 +267,7 @@ class McapLog:
         self._busy = False
         self._close_requested = False
         self._lock = threading.Lock()
+        self._holder: int | None = None   # the thread holding the lock across records (held())
         self._flush_ns = int(flush_interval_s * _NS)
         self._flush_interval_s = flush_interval_s
         self._channels: dict[str, int] = {}
@@ -331,7 +334,7 @@ class McapLog:
         if self.closed or self._failed:
             self._channels[topic] = -1
             return
-        with self._lock:
+        with self._guard():
             self._busy = True
             try:
                 self._register(topic, schema)
@@ -368,7 +371,7 @@ class McapLog:
             template = self._frame_template(key)
         payload = (template % (t, data.hex() if data else "")).encode()
         ns = int(t * _NS)
-        with self._lock:
+        with self._guard():
             self._busy = True
             try:
                 if self._fast is not None:
@@ -463,7 +466,7 @@ class McapLog:
         if t - t != 0.0 or not 0.0 <= t < _MAX_T:
             t = time.time()
         ns = int(t * _NS)
-        with self._lock:
+        with self._guard():
             self._busy = True
             try:
                 if self._fast is not None:
@@ -496,7 +499,7 @@ class McapLog:
             return
         if self._busy:
             return
-        with self._lock:
+        with self._guard():
             self._busy = True
             try:
                 self._flush(self._last_flush_ns)
@@ -504,6 +507,30 @@ class McapLog:
                 self._fail(exc)
             finally:
                 self._busy = False
+
+    def _guard(self):
+        """The log's lock, or nothing when this thread holds it already (inside held())."""
+        return _NO_LOCK if self._holder == threading.get_ident() else self._lock
+
+    @contextlib.contextmanager
+    def held(self):
+        """Hold the log's lock across many records from this thread (a batch of received frames).
+
+        One acquire per batch instead of one per record: CPython 3.11 reads the monotonic clock
+        on every lock acquire, a system call where there is no vDSO (the vcan guest). Other
+        threads wait for the batch to end; a close() on this thread waits for it too.
+        """
+        if self._holder == threading.get_ident():
+            yield
+            return
+        with self._lock:
+            self._holder = threading.get_ident()
+            try:
+                yield
+            finally:
+                self._holder = None
+        if self._close_requested:
+            self.close()
 
     def _fail(self, exc: OSError) -> None:
         self._failed = True
@@ -523,7 +550,8 @@ class McapLog:
         """Write the summary and footer and close the file. Idempotent; safe from a signal handler."""
         if self.closed:
             return
-        if self._busy:  # a signal arrived mid-write on this thread: close at the end of that write
+        if self._busy or self._holder == threading.get_ident():
+            # a signal arrived mid-write (or mid-batch) on this thread: close at the end of that write
             self._close_requested = True
             return
         self.closed = True

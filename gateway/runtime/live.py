@@ -13,6 +13,7 @@ may be a send); a full transmit queue (ENOBUFS) is counted, not a failure.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import signal
 import socket
@@ -151,13 +152,7 @@ class LiveLoop:
                     if self.on_idle:
                         self.on_idle()
                 else:
-                    self.res.frames += len(frames)
-                    lost = None
-                    for msg in frames:
-                        out = pipeline.on_frame(msg)
-                        if out and (exc := self._transmit(out)) is not None and lost is None:
-                            lost = exc            # the rest of the batch is still processed and logged;
-                            self.tx_lost = True   # its transmit errors are only counted
+                    lost = self._process(frames)
                 # The kernel reports an interface going down once per socket, to the first call on it: when
                 # that is a send, the next receive sees nothing wrong, so the send's failure is the bus's
                 if lost is not None and not self._reconnect("transmit", lost):
@@ -166,6 +161,19 @@ class LiveLoop:
             self._close()
         self.res.wall_s = time.monotonic() - wall0
         return self.res
+
+    def _process(self, frames: list[can.Message]) -> Exception | None:
+        """A batch of received frames through the pipeline, the log's lock held once for all of them."""
+        self.res.frames += len(frames)
+        lost = None
+        held = getattr(self.pipeline.log, "held", None)
+        with held() if held is not None else contextlib.nullcontext():
+            for msg in frames:
+                out = self.pipeline.on_frame(msg)
+                if out and (exc := self._transmit(out)) is not None and lost is None:
+                    lost = exc            # the rest of the batch is still processed and logged;
+                    self.tx_lost = True   # its transmit errors are only counted
+        return lost
 
     def _close(self) -> None:
         exact = kernel_drops(self.bus)            # the final count, exact (one system call)
