@@ -60,6 +60,7 @@ examples:
             raise
         try:
             bus = open_bus(**kw)
+            info = tune_socketcan(bus)   # at once: frames queue from here on while the pipeline is built
         except BaseException:
             if log is not None:  # nothing was recorded: leave no empty log behind
                 log.close()
@@ -75,7 +76,6 @@ examples:
         pipeline.log = log
         if view is not None:
             pipeline.stats_sources["foxglove"] = view.stats
-        info = tune_socketcan(bus)
         first = [bus]
 
         def factory():
@@ -120,7 +120,8 @@ examples:
             print(f"apugw run: {remember_cycle(store_path, args.unit, source, pipeline.diagnoser)}", file=sys.stderr)
         st = pipeline.stats
         print(f"apugw run: {st.frames_rx} frames received, {st.frames_tx} sent, {st.error_total()} frame errors, "
-              f"{st.clashes} id clashes, {res.reconnects} reconnects; health {pipeline.health_state}", file=sys.stderr)
+              f"{st.clashes} id clashes, {res.reconnects} reconnects, {st.dropped} dropped by the kernel "
+              f"(received by {res.receiver}); health {pipeline.health_state}", file=sys.stderr)
         if log is not None and log.error:
             print(f"apugw run: the log could not be written completely: {log.error}", file=sys.stderr)
             return 1
