@@ -20,7 +20,9 @@ from gateway.faults import FaultCatalogue
 
 pytestmark = pytest.mark.vcan
 
-FAULT, ONSET, MAGNITUDE, DURATION = "oil_pressure_drop", 40.0, 85.0, 56.0  # raised ~2.4 s after onset
+# the fault begins in the start (10 s), where the within-run reference alone never saw it: the type's
+# start reference raises it in the start (issue 16)
+FAULT, ONSET, MAGNITUDE, DURATION = "oil_pressure_drop", 10.0, 85.0, 56.0
 
 
 def test_canplayer_scenario_gateway_raises_the_fault_and_candump_sees_it(tmp_dir, dbc_path, vcan_channel,
