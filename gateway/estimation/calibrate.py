@@ -351,9 +351,13 @@ def main(argv: list[str] | None = None) -> int:
         params, sigma, runs = calibrate_logs(args.logs, cfg)
         text = model_toml(params, sigma, [str(p) for p in args.logs], cfg["model"])
         load_config(None, {"model": _parse_model(text)})       # the output must load as a config
+        from gateway.trend.calibration import calibrate_trend_logs
+        trend = calibrate_trend_logs(args.logs, load_config(args.config, {"model": _parse_model(text)}))
+        text += trend.toml()
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    print("\n".join(trend.report()), file=sys.stderr)
     if args.output:
         with open(args.output, "w", encoding="utf-8") as fh:
             fh.write(text)

@@ -25,6 +25,11 @@ Per-cycle record (kind "run", at shutdown or finish; kind "start" when the start
       margin  = egt_running_limit_k - EGT_ref
       P_100   = p0 + p1 + p2 + mean(oil_offset);  V_100 = v0 + v2 + mean(vib_excess)
 
+  then each of these (and the start parameters) less the type's residual ambient and load dependence
+  c . [T_in - 288.15, h_p, L - L_ref, B - B_ref] ([trend.correction], gateway.trend.correction; the
+  schedule-only values are kept under "uncorrected"). The schedules and corrections of a type are fitted
+  from its healthy logs by gateway.trend.calibration.
+
 In-run forecast (/apu/forecast, at most every period_s, while step.alarms names a fault with a health
 parameter): magnitude = parameter - its mean over healthy steady running before the alarm (0 if none);
 growth rate = LS slope of 1 Hz samples over growth_window_s with its standard error (times
@@ -41,7 +46,7 @@ import numpy as np
 from statistics import NormalDist
 
 from gateway.estimation.model import HEALTH_NAMES, STATE_NAMES, ModelParams
-from gateway.trend import schemas
+from gateway.trend import correction, schemas
 
 T_STD = 288.15
 P_STD = 101.325
@@ -76,11 +81,11 @@ class _RunAccumulator:
         self.h_sum = np.zeros(len(HEALTH_NAMES))
         self.h_sq = np.zeros(len(HEALTH_NAMES))
         self.var_sum = np.zeros(len(HEALTH_NAMES))
-        self.tin = self.pamb = 0.0
+        self.tin = self.pamb = self.load = self.bleed = 0.0
         self.fuel_ratio = 0.0                              # sum of W / W_schedule
         self.alarms: set[str] = set()
 
-    def add(self, dt, h, hstd, tin, pamb, fuel_ratio):
+    def add(self, dt, h, hstd, tin, pamb, fuel_ratio, load, bleed):
         self.n += 1
         self.dt_sum += dt
         self.h_sum += h
@@ -88,6 +93,8 @@ class _RunAccumulator:
         self.var_sum += hstd * hstd
         self.tin += tin
         self.pamb += pamb
+        self.load += load
+        self.bleed += bleed
         self.fuel_ratio += fuel_ratio
 
 
@@ -122,6 +129,9 @@ class TrendMonitor:
         self._start_speed_fraction = float(tc["start_speed_fraction"])
         self._steady_speed_band = float(tc["steady_speed_band"])
         self._steady_hold_s = float(tc["steady_hold_s"])
+        self._corrections = {k: [float(c) for c in v] for k, v in tc.get("correction", {}).items()
+                             if not k.endswith("_range")}
+        self.samples: list[tuple] | None = None   # a list: every steady sample (W, L, B, T_in, p_amb) kept
         self._w_sched_ref = self._fuel_schedule(float(tc["reference_load_kw"]), float(tc["reference_bleed_pct"]),
                                                 1.0, 1.0)
         s0_ref = self._egt_schedule_ref(self._w_sched_ref)
@@ -193,7 +203,9 @@ class TrendMonitor:
             pamb = ul[U_PAMB] if uvl[U_PAMB] else P_STD
             theta, delta = tin / T_STD, pamb / P_STD
             ratio = xl[I_W] / max(self._fuel_schedule(load, bleed, delta, theta), 1e-6)
-            self.acc.add(dt, h, sd[5:], tin, pamb, ratio)
+            self.acc.add(dt, h, sd[5:], tin, pamb, ratio, load, bleed)
+            if self.samples is not None:
+                self.samples.append((xl[I_W], load, bleed, tin, pamb))
             if not step.alarms and step.posterior[0] > 0.5:
                 self._baseline_sum += h
                 self._baseline_n += 1
@@ -240,6 +252,8 @@ class TrendMonitor:
             std = np.sqrt(acc.var_sum / n)
             tin, pamb = acc.tin / n, acc.pamb / n
             rec["inlet_temp_k"], rec["ambient_pressure_kpa"], rec["theta"] = tin, pamb, tin / T_STD
+            rec["pressure_altitude_km"] = correction.pressure_altitude_km(pamb)
+            rec["load_kw"], rec["bleed_pct"] = acc.load / n, acc.bleed / n
             rec["health"] = {name: {"value": float(mean[i]), "std": float(std[i]), "scatter": float(scatter[i])}
                              for i, name in enumerate(HEALTH_NAMES)}
             w_ref = acc.fuel_ratio / n * self._w_sched_ref
@@ -251,14 +265,26 @@ class TrendMonitor:
             rec["egt_margin_k"] = float(self.lim["egt_running_limit_k"]) - egt_ref
             rec["oil_pressure_ref_kpa"] = p.p0 + p.p1 + p.p2 + float(mean[IDX["oil_offset"] - 5])
             rec["vibration_100_mm_s"] = p.v0 + p.v2 + float(mean[IDX["vib_excess"] - 5])
+            self._correct(rec)
         else:
-            for k in ("inlet_temp_k", "ambient_pressure_kpa", "theta", "egt_ref_k", "egt_margin_k",
-                      "oil_pressure_ref_kpa", "vibration_100_mm_s", "fuel_flow_ref_kgh"):
+            for k in ("inlet_temp_k", "ambient_pressure_kpa", "theta", "pressure_altitude_km", "load_kw",
+                      "bleed_pct", "egt_ref_k", "egt_margin_k", "oil_pressure_ref_kpa", "vibration_100_mm_s",
+                      "fuel_flow_ref_kgh"):
                 rec[k] = None
             rec["health"] = {}
         self._write(rec)
         self._reset_cycle()
         self.cycle_has_data = False
+
+    def _correct(self, rec: dict) -> None:
+        """The type's ambient and load corrections (gateway.trend.correction); the values the schedules
+        alone give are kept under "uncorrected"."""
+        x = correction.regressors(rec, float(self.tc["reference_load_kw"]), float(self.tc["reference_bleed_pct"]))
+        raw = {k: rec.get(k) for k in correction.CORRECTED}
+        rec["uncorrected"] = raw
+        rec.update(correction.correct(raw, x, self._corrections))
+        if rec["egt_margin_k"] is not None:
+            rec["egt_ref_k"] = float(self.lim["egt_running_limit_k"]) - rec["egt_margin_k"]
 
     def _write(self, rec: dict) -> None:
         self.records.append(rec)

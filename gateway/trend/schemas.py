@@ -33,6 +33,12 @@ def trend() -> dict[str, Any]:
             "inlet_temp_k": _num("K, mean inlet temperature"),
             "ambient_pressure_kpa": _num("kPa, mean ambient pressure"),
             "theta": _num("inlet temperature / 288.15 K"),
+            "pressure_altitude_km": _num("km, ISA pressure altitude of the mean ambient pressure"),
+            "load_kw": _num("kW, mean generator load over steady running"),
+            "bleed_pct": _num("%, mean bleed demand over steady running"),
+            "uncorrected": {"type": "object", "description": "the corrected parameters as the schedules alone "
+                            "give them, before the type's ambient and load corrections ([trend.correction])",
+                            "additionalProperties": _NUM},
             "steady_s": _num("s of steady running the run parameters are averaged over"),
             "egt_ref_k": _num("K, EGT at the reference point, standard day"),
             "egt_margin_k": _num("K, EGT running limit minus egt_ref_k"),
