@@ -1,16 +1,23 @@
 """`apugw trend`: the trend store per APU serial number (add a log's trend records, show the trends).
 
-    apugw trend add LOG.mcap [LOG2.mcap ...] --unit SN [--store FILE]
-    apugw trend show --unit SN [--store FILE] [--png FILE] [--config FILE]
+    apugw trend add LOG.mcap [LOG2.mcap ...] --unit SN [--store FILE] [--cycle N] [--config TYPE.toml]
+    apugw trend show --unit SN [--store FILE] [--png FILE] [--json] [--config TYPE.toml]
+
+Cycle order (gateway.trend.cycles): a log whose clock is absolute sits at its start time; any other
+log at the place given: --cycle N for the first log, N + 1 for the next, ..., or, without --cycle,
+after the unit's newest cycle in argument order. The forecast needs the type's limits: a type file
+(--config) without [trend.limits] is refused.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import json
+import sys
 from pathlib import Path
 
 from gateway.errors import UsageError
+from gateway.trend.cycles import first_frame_time, log_cycle_key
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
 
 
@@ -33,10 +40,14 @@ def trend_records_of_log(path: Path, config: dict) -> tuple[list[dict], bool]:
     return sink.records.get("/apu/trend", []), True
 
 
-def _fmt(v, nd=1) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return f"{v:.{nd}f}"
+def _cycle_number(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a cycle number >= 0")
+    return n
 
 
 class TrendCommand:
@@ -53,8 +64,13 @@ class TrendCommand:
         sub.required = True
         a = sub.add_parser("add", help="add the trend records of one or more logs (a log added twice counts once)")
         a.add_argument("logs", nargs="+", metavar="LOG.mcap")
+        a.add_argument("--cycle", type=_cycle_number, metavar="N",
+                       help="cycle number of the first log (the next N+1, ...) when the logs' clocks are not "
+                            "absolute (default: after the unit's newest cycle, in argument order)")
         s = sub.add_parser("show", help="print the unit's trend table and forecasts; --png plots them")
         s.add_argument("--png", metavar="FILE", help="plot each trended parameter, its limit and the forecast")
+        s.add_argument("--json", action="store_true",
+                       help="print every cycle's record and every forecast as one JSON document")
         for p in (a, s):
             p.add_argument("--unit", required=True, metavar="SN", help="APU serial number")
             p.add_argument("--store", default=str(DEFAULT_STORE), metavar="FILE",
@@ -75,40 +91,35 @@ class TrendCommand:
             if not p.is_file():
                 raise UsageError(f"{p}: no such log file")
         with TrendStore(args.store) as store:
-            for p in paths:
+            for i, p in enumerate(paths):
                 recs, replayed = trend_records_of_log(p, config)
-                n = store.add(unit, recs, log_source_key(p))
+                source = log_source_key(p)
+                key = log_cycle_key(first_frame_time(p), None if args.cycle is None else args.cycle + i)
+                n = store.add(unit, recs, source, key=key)
+                got = store.source_key(unit, source)
                 how = " (replayed through the gateway)" if replayed else ""
-                print(f"{p}: {len(recs)} trend records{how}, {n} new for {unit}")
+                where = "" if got is None else f", cycle key {got.value:.10g} ({got.basis})"
+                print(f"{p}: {len(recs)} trend records{how}, {n} new for {unit}{where}")
         return 0
 
     def _show(self, args, unit: str, config: dict) -> int:
-        from gateway.trend.series import PARAMETERS, forecast_unit
+        from gateway.trend.view import check_type_limits, table_lines, trend_view
+        check_type_limits(args.config)
         if not Path(args.store).is_file():
             raise UsageError(f"--store {args.store}: no trend store there (fill it with `apugw trend add`)")
         with TrendStore(args.store) as store:
-            runs = store.records(unit, "run")
-        if not runs:
+            keyed = store.keyed_records(unit, "run")
+        if not keyed:
             raise UsageError(f"--unit {unit}: no run records in {args.store}")
-        cols = list(PARAMETERS)
-        print(f"unit {unit}: {len(runs)} cycles ({args.store})")
-        head = ["cycle", "t"] + cols + ["alarms"]
-        rows = []
-        for i, r in enumerate(runs):
-            rows.append([str(i), _fmt(r.get("t"), 0)] + [_fmt(r.get(c)) for c in cols] + [",".join(r.get("alarms") or []) or "-"])
-        widths = [max(len(h), *(len(r[j]) for r in rows)) for j, h in enumerate(head)]
-        print("  ".join(h.ljust(w) for h, w in zip(head, widths)).rstrip())
-        for r in rows:
-            print("  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip())
-        fcs = forecast_unit(config, runs)
-        print("\ncycles to limit (from the newest cycle):")
-        for k, c in fcs.items():
-            p = PARAMETERS[k]
-            slope = "" if c.slope_per_cycle is None else f", trend {c.slope_per_cycle:+.3g} {p.unit}/cycle"
-            print(f"  {k:22s} limit {'>=' if p.direction == 'min' else '<='} {p.limit(config):g} {p.unit}: "
-                  f"{c.text()}{slope}")
+        view = trend_view(unit, keyed, config, args.store)
+        if args.json:
+            print(json.dumps(view, allow_nan=False))
+        else:
+            print("\n".join(table_lines(view)))
         if args.png:
             from gateway.trend.plot import plot_trends
-            out = plot_trends(runs, fcs, config, args.png, title=f"APU {unit}")
-            print(f"plot -> {out}")
+            from gateway.trend.series import forecast_unit
+            runs = [r for r, _, _ in keyed]
+            out = plot_trends(runs, forecast_unit(config, runs), config, args.png, title=f"APU {unit}")
+            print(f"plot -> {out}", file=sys.stderr if args.json else sys.stdout)
         return 0

@@ -8,7 +8,7 @@ Layout (see /work/shared/design.md, section MCAP):
   the hot path) and validates against :data:`gateway.recording.schemas.CAN_FRAME_SCHEMA`;
 - JSON topics added with :meth:`McapLog.add_channel` (JSON Schema draft 2020-12), messages
   with :meth:`McapLog.json`, log time = ``t`` in ns;
-- attachment ``apu.dbc`` (``application/x-dbc``), metadata ``apugw`` (command line,
+- attachment ``apu.dbc`` (``application/x-dbc``), metadata ``apugw`` (command line, start_time_unix,
   versions) and ``config`` (each top-level table as a JSON string).
 
 Durability: a chunk is closed and the file flushed at least once per second of log time
@@ -303,7 +303,9 @@ class McapLog:
             if dbc_bytes is not None:
                 self._writer.add_attachment(create_time=dbc_mtime, log_time=now, name=DBC_ATTACHMENT,
                                             media_type=DBC_MEDIA_TYPE, data=dbc_bytes)
-            info = {"command": shlex.join(sys.argv), "command_line": shlex.join(sys.argv), **versions()}
+            # start_time_unix: when the recording began (the trend store's cycle order falls back on it)
+            info = {"command": shlex.join(sys.argv), "command_line": shlex.join(sys.argv),
+                    "start_time_unix": repr(time.time()), **versions()}
             for k, v in (metadata or {}).items():
                 info[str(k)] = v if isinstance(v, str) else dumps(v).decode()
             self._writer.add_metadata("apugw", info)
