@@ -7,12 +7,14 @@ put through the real gateway pipeline (frames -> decode -> assembly -> EKF/class
 TrendMonitor as an observer; the run records' trended parameter is forecast (gateway.trend.forecast)
 after every cycle. Figures:
 
-- prognostics_alpha_lambda_accuracy: fraction of seeds whose forecast made at half the true life
-  (lambda = 0.5) lies within +-20 % of the true cycles to limit (alpha = 0.2), beside the naive
-  baseline (slope of the last two records extrapolated to the limit).
+- prognostics_alpha_lambda_accuracy_l50 / _l75: fraction of seeds whose forecast made at half (lambda
+  = 0.5) and three quarters (0.75) of the true life lies within +-20 % of the true cycles to limit
+  (alpha = 0.2), beside the naive baseline (slope of the last two records extrapolated to the limit).
+- prognostics_interval_coverage_l50 / _l75: fraction of those forecasts whose interval covers the truth.
 - prognostics_horizon_cycles: mean prognostic horizon (alpha = 0.2 bounds around the truth, width
-  alpha * end of life), beside the naive baseline's.
-- prognostics_interval_coverage: fraction of those half-life forecasts whose interval covers the truth.
+  alpha * end of life), beside the naive baseline's; the note has every seed's forecasts.
+- prognostics_healthy_crossing_forecasts: forecasts of a limit crossing (any trended parameter, after
+  every cycle) on units of the same kind without degradation: must be 0.
 """
 
 from __future__ import annotations
@@ -100,58 +102,101 @@ def forecasts_along(plan, runs, config: dict | None = None):
     return out
 
 
-def score(plan, runs, config=None, alpha: float = 0.2):
-    """alpha-lambda at lambda = 0.5, interval coverage there, and the prognostic horizon (method, naive)."""
-    from gateway.trend.forecast import alpha_lambda, prognostic_horizon
-    along = forecasts_along(plan, runs, config)
-    eol = plan.life_cycles
-    i_half = int(round(0.5 * eol))
-    i_half = min(i_half, len(along) - 1)
-    _, truth, c, naive = along[i_half]
+def _at(along, eol: float, lam: float, alpha: float) -> dict:
+    """The forecast made at lambda of the true life: truth, median, interval, covered, alpha-lambda."""
+    from gateway.trend.forecast import alpha_lambda
+    i = min(int(round(lam * eol)), len(along) - 1)
+    _, truth, c, naive = along[i]
     med = c.median if c.status == "forecast" else None
     covered = c.status == "forecast" and c.lo <= truth and (c.hi is None or truth <= c.hi)
+    return {"i": i, "truth": truth, "median": med, "lo": c.lo, "hi": c.hi, "status": c.status,
+            "covered": covered, "alpha_lambda": alpha_lambda(truth, med, alpha), "naive": naive,
+            "naive_alpha_lambda": alpha_lambda(truth, naive, alpha)}
+
+
+def score(plan, runs, config=None, alpha: float = 0.2, lambdas=(0.5, 0.75)):
+    """alpha-lambda and interval coverage at each lambda (the first also at the top level, with i_half),
+    and the prognostic horizon (method, naive)."""
+    from gateway.trend.forecast import prognostic_horizon
+    along = forecasts_along(plan, runs, config)
+    eol = plan.life_cycles
+    at = {lam: _at(along, eol, lam, alpha) for lam in lambdas if lam * eol <= len(along) - 0.5}
     t = [a[0] for a in along]
     r = [a[1] for a in along]
     ph = prognostic_horizon(t, r, [a[2].median if a[2].status == "forecast" else None for a in along], eol, alpha)
     ph_naive = prognostic_horizon(t, r, [a[3] for a in along], eol, alpha)
-    return {"truth": truth, "median": med, "lo": c.lo, "hi": c.hi, "status": c.status, "covered": covered,
-            "alpha_lambda": alpha_lambda(truth, med, alpha), "naive": naive,
-            "naive_alpha_lambda": alpha_lambda(truth, naive, alpha), "ph": ph, "ph_naive": ph_naive,
-            "i_half": i_half, "eol": eol}
+    first = at[lambdas[0]]
+    return {**{k: v for k, v in first.items() if k != "i"}, "i_half": first["i"], "at": at,
+            "ph": ph, "ph_naive": ph_naive, "eol": eol}
+
+
+def healthy_crossings(d, config=None, processes: int | None = None) -> tuple[int, int]:
+    """(forecasts of a crossing, forecasts made) over every cycle of the same unit without degradation,
+    for every trended parameter with a limit: a healthy unit must get none."""
+    from dataclasses import replace
+    from gateway.config import load_config
+    from gateway.trend.series import PARAMETERS, forecast_parameter
+    config = config or load_config()
+    _, runs = degradation_series(replace(d, rate=0.0, initial=0.0), processes=processes)
+    n_cross = n = 0
+    for key in PARAMETERS:
+        vals = trend_values(runs, key)
+        for i in range(len(runs)):
+            c = forecast_parameter(config, key, list(range(i + 1)), vals[: i + 1])
+            n += c.status != "too_few"
+            n_cross += c.status in ("forecast", "at_limit")
+    return n_cross, n
+
+
+def _num(v, nd: int = 1, none: str = "-") -> str:
+    return none if v is None else f"{v:.{nd}f}"
+
+
+def _note(lam: float, a: dict) -> str:
+    return (f"lambda {lam}: truth {a['truth']:.1f} forecast {_num(a['median'])} [{_num(a['lo'])}, "
+            f"{_num(a['hi'], none='open')}] naive {_num(a['naive'], 0)}")
 
 
 def run(quick: bool = False):
-    from sim.degrade import Degradation
+    from sim.degrade import Degradation, degradation_plan
     seeds = [11, 12] if quick else [11, 12, 13, 14, 15, 16]
     modes = [("turbine", 2.5), ("oil_pump", 1.5), ("bearing", 0.05)]
-    scores = []
-    notes = []
+    lambdas = (0.5, 0.75)
+    scores, notes = [], []
     for j, seed in enumerate(seeds):
         mode, rate = modes[j % len(modes)]
-        from sim.degrade import degradation_plan
-        d = Degradation(mode, rate, 1, seed=seed, duration_s=60.0)
-        life = degradation_plan(d).life_cycles
+        life = degradation_plan(Degradation(mode, rate, 1, seed=seed, duration_s=60.0)).life_cycles
         n = int(math.ceil(life * (0.55 if quick else 0.9)))
         d = Degradation(mode, rate, max(n, 10), seed=seed, duration_s=60.0)
         plan, runs = degradation_series(d)
-        s = score(plan, runs)
+        s = score(plan, runs, lambdas=lambdas)
         scores.append(s)
-        notes.append(f"{mode}/{seed}: truth {s['truth']:.0f} forecast {s['median']} naive "
-                     f"{'-' if s['naive'] is None else round(s['naive'])}")
+        notes.append(f"{mode}/{seed}: " + ", ".join(_note(lam, a) for lam, a in s["at"].items()))
+    healthy = [Degradation(m, 0.0, 20 if quick else 40, seed=seed, duration_s=60.0)
+               for (m, _), seed in zip(modes[:1 if quick else 2], (17, 18))]
+    cross = [healthy_crossings(d) for d in healthy]
+    figs = []
+    for lam in lambdas:
+        got = [s["at"][lam] for s in scores if lam in s["at"]]
+        if not got:
+            continue
+        k = len(got)
+        figs.append(Figure(f"prognostics_alpha_lambda_accuracy_l{int(lam * 100)}",
+                           sum(a["alpha_lambda"] for a in got) / k,
+                           f"naive_last_slope_alpha_lambda_accuracy_l{int(lam * 100)}",
+                           sum(a["naive_alpha_lambda"] for a in got) / k,
+                           f"alpha 0.2, lambda {lam}, {k} degradation runs (60 s cycles through the pipeline)"))
+        figs.append(Figure(f"prognostics_interval_coverage_l{int(lam * 100)}", sum(a["covered"] for a in got) / k,
+                           None, None, f"90 % interval covers the truth at lambda {lam}"))
     n = len(scores)
-    acc = sum(s["alpha_lambda"] for s in scores) / n
-    acc_naive = sum(s["naive_alpha_lambda"] for s in scores) / n
-    cov = sum(s["covered"] for s in scores) / n
-    ph = sum(s["ph"] for s in scores) / n
-    ph_naive = sum(s["ph_naive"] for s in scores) / n
-    return [
-        Figure("prognostics_alpha_lambda_accuracy", acc, "naive_last_slope_alpha_lambda_accuracy", acc_naive,
-               f"alpha 0.2, lambda 0.5, {n} degradation runs (60 s cycles through the pipeline); " + "; ".join(notes)),
-        Figure("prognostics_interval_coverage", cov, None, None, "90 % interval covers the truth at lambda 0.5"),
-        Figure("prognostics_horizon_cycles", ph, "naive_last_slope_horizon_cycles", ph_naive,
-               "mean prognostic horizon, alpha 0.2 of the end of life" + (" (runs cut at 55 % of life)" if quick else
-                                                                          " (runs to 90 % of life)")),
-    ]
+    figs.append(Figure("prognostics_horizon_cycles", sum(s["ph"] for s in scores) / n,
+                       "naive_last_slope_horizon_cycles", sum(s["ph_naive"] for s in scores) / n,
+                       "mean prognostic horizon, alpha 0.2 of the end of life"
+                       + (" (runs cut at 55 % of life)" if quick else " (runs to 90 % of life)") + "; " + "; ".join(notes)))
+    figs.append(Figure("prognostics_healthy_crossing_forecasts", sum(c for c, _ in cross), None, None,
+                       f"forecasts of a limit crossing on {len(healthy)} healthy units ({sum(m for _, m in cross)} "
+                       f"forecasts, every parameter after every cycle)"))
+    return figs
 
 
 if __name__ == "__main__":
