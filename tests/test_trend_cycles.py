@@ -161,3 +161,23 @@ def test_recorded_start_of_an_asc_and_an_mcap(tmp_path):
     with McapLog(mc) as log:
         log.frame(can.Message(timestamp=0.0, arbitration_id=1, data=b"\x00", is_extended_id=False))
     assert recorded_start(mc) == pytest.approx(t, abs=600.0)
+
+
+def test_add_log_falls_back_on_the_recorded_start(tmp_path):
+    """The store's add_log (no order given): zero-clock MCAP logs sit at their recorded start."""
+    from gateway.recording import McapLog
+    from gateway.trend import schemas
+    st = TrendStore(tmp_path / "t.sqlite")
+    paths = []
+    for i, v in enumerate((1.0, 2.0)):
+        p = tmp_path / f"r{i}.mcap"
+        with McapLog(p, metadata={"start_time_unix": repr(1.75e9 + 86400.0 * (1 - i))}) as log:
+            log.add_channel("/apu/trend", schemas.trend())
+            log.frame(can.Message(timestamp=0.0, arbitration_id=1 + i, data=b"\x00", is_extended_id=False))
+            log.json("/apu/trend", 60.0, run(60.0, v))
+        paths.append(p)
+    for p in paths:
+        assert st.add_log("SN3", p) == 1
+    # r1 was recorded a day before r0: it is the first cycle
+    assert [r["egt_margin_k"] for r in st.records("SN3")] == [2.0, 1.0]
+    assert {k.basis for _, _, k in st.keyed_records("SN3")} == {"recorded_start"}

@@ -39,7 +39,8 @@ from pathlib import Path
 from typing import Iterable
 
 from gateway.errors import UsageError
-from gateway.trend.cycles import CycleKey, first_frame_time, log_cycle_key, recorded_start, records_cycle_key
+from gateway.trend.cycles import (CycleKey, first_frame_time, is_absolute, log_cycle_key, recorded_start,
+                                  records_cycle_key)
 
 DEFAULT_STORE = Path("logs") / "trend.sqlite"
 SCHEMA_VERSION = 2
@@ -89,9 +90,8 @@ def log_key(path, given: float | None = None) -> CycleKey | None:
         first = first_frame_time(path)
     except UsageError:
         first = None
-    if log_cycle_key(first) is not None or given is not None:
-        return log_cycle_key(first, given)
-    return log_cycle_key(first, None, recorded_start(path))
+    needs_start = given is None and not is_absolute(first)      # the file's recorded start: the last resort
+    return log_cycle_key(first, given, recorded_start(path) if needs_start else None)
 
 
 class TrendStore:
