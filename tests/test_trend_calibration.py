@@ -37,6 +37,12 @@ def test_fuel_schedule_recovered_from_samples():
     flat = np.column_stack([w, load, bleed, np.full(n, 288.15), np.full(n, 101.325)])
     with pytest.raises(UsageError, match="do not vary ambient"):
         fit_fuel_schedule(flat)
+    # given the configuration's schedule, what the samples cannot tell keeps its value
+    given = {"fuel_drag_kgh": 120.0, "fuel_bleed_kgh": 7.0, "fuel_const_kgh": 0.0, "fuel_per_kw": 0.0}
+    no_bleed = np.column_stack([w - 50.0 * bleed / 100 * air, load, np.zeros(n), tin, pamb])
+    s = fit_fuel_schedule(no_bleed, given)
+    assert s.kept == ("fuel_bleed_kgh",) and s.bleed_kgh == 7.0
+    assert s.drag_kgh == pytest.approx(120.0, abs=1.0) and s.per_kw == pytest.approx(0.4, abs=0.01)
 
 
 def test_correction_recovered_from_records():
@@ -104,6 +110,7 @@ def _ambient_slopes(records, key, raw=False):
     return b[1:], np.sqrt(np.diag(cov))[1:]
 
 
+@pytest.mark.slow
 def test_type_file_holds_the_trend_calibration(type_file):
     text = type_file.read_text()
     assert "[model]" in text and "[trend]" in text and "[trend.correction]" in text
@@ -114,6 +121,7 @@ def test_type_file_holds_the_trend_calibration(type_file):
     assert any(v != 0.0 for v in cfg["trend"]["correction"]["peak_start_egt_k"])
 
 
+@pytest.mark.slow
 def test_corrected_margin_does_not_depend_on_ambient(check_records):
     recs = check_records
     assert len(recs) >= 14
@@ -128,6 +136,7 @@ def test_corrected_margin_does_not_depend_on_ambient(check_records):
     assert slopes[0] > 5.0 * se[0], (slopes, se)
 
 
+@pytest.mark.slow
 def test_forecast_refuses_a_type_file_without_limits(type_file, tmp_path, capsys):
     store = tmp_path / "t.sqlite"
     from gateway.trend.store import TrendStore

@@ -53,6 +53,7 @@ class FuelSchedule:
     per_kw: float
     n_samples: int
     rms_kgh: float
+    kept: tuple[str, ...] = ()                           # not identifiable from the samples: as given
 
     def table(self) -> dict[str, float]:
         return dict(zip(FUEL_KEYS, (self.drag_kgh, self.bleed_kgh, self.const_kgh, self.per_kw)))
@@ -86,7 +87,8 @@ class TrendCalibration:
         """Human-readable lines: the schedule, and per parameter its scatter and its corrections."""
         s = self.schedule
         lines = [f"trend: fuel schedule W = ({s.drag_kgh:.4g} + {s.bleed_kgh:.4g} B/100) delta/sqrt(theta) "
-                 f"{s.const_kgh:+.4g} {s.per_kw:+.4g} L kg/h ({s.n_samples} steady samples, rms {s.rms_kgh:.3g} kg/h)",
+                 f"{s.const_kgh:+.4g} {s.per_kw:+.4g} L kg/h ({s.n_samples} steady samples, rms {s.rms_kgh:.3g} kg/h"
+                 + (f"; kept from the configuration, the logs cannot tell: {', '.join(s.kept)})" if s.kept else ")"),
                  f"trend: residual scatter over {self.n_cycles} healthy cycles (sd): given config -> fitted "
                  f"schedule -> corrected"]
         for k, c in self.corrections.items():
@@ -117,8 +119,10 @@ class TrendCalibration:
 
 
 # -- the functional core ------------------------------------------------------------------------------
-def fit_fuel_schedule(samples) -> FuelSchedule:
-    """Least squares of the fuel schedule over steady samples (W, L, B, T_in, p_amb)."""
+def fit_fuel_schedule(samples, given: dict | None = None) -> FuelSchedule:
+    """Least squares of the fuel schedule over steady samples (W, L, B, T_in, p_amb). A coefficient the
+    samples cannot tell (no spread of air density, no bleed, one load) keeps its value in `given` (the
+    [trend] table the calibration started from) and is named in `kept`; without `given`, an error."""
     a = np.asarray(samples, float).reshape(-1, 5)
     a = a[np.all(np.isfinite(a), axis=1)]
     if len(a) < 20:
@@ -127,13 +131,19 @@ def fit_fuel_schedule(samples) -> FuelSchedule:
     w, load, bleed, tin, pamb = a.T
     air = (pamb / corr.P_STD) / np.sqrt(tin / corr.T_STD)
     X = np.column_stack([air, bleed / 100.0 * air, np.ones(len(a)), load])
-    if np.linalg.matrix_rank(X / np.maximum(np.abs(X).max(axis=0), 1e-12), tol=1e-6) < 4:
+    spread = (np.ptp(air) > 0.01, np.ptp(bleed) > 5.0, True, np.ptp(load) > 5.0)
+    free = [j for j in range(4) if spread[j]]
+    if len(free) < 4 and given is None:
         raise UsageError("the healthy logs do not vary ambient, bleed and load enough to fit the trend's fuel "
                          "schedule: give cycles at different inlet temperatures or altitudes, with and without "
                          "bleed and at several generator loads")
-    c, *_ = np.linalg.lstsq(X, w, rcond=None)
+    c = np.array([float(given[k]) if given is not None else 0.0 for k in FUEL_KEYS])
+    fixed = [j for j in range(4) if j not in free]
+    rhs = w - X[:, fixed] @ c[fixed]
+    c[free] = np.linalg.lstsq(X[:, free], rhs, rcond=None)[0]
     rms = float(np.sqrt(np.mean((w - X @ c) ** 2)))
-    return FuelSchedule(*(float(v) for v in c), n_samples=len(a), rms_kgh=rms)
+    return FuelSchedule(*(float(v) for v in c), n_samples=len(a), rms_kgh=rms,
+                        kept=tuple(FUEL_KEYS[j] for j in fixed))
 
 
 def _finite(v) -> bool:
@@ -224,7 +234,7 @@ def calibrate_trend_logs(paths, config: dict) -> TrendCalibration:
         recs, s = replay_trend(p, config, keep_samples=True)
         samples.extend(s)
         given.extend(healthy_runs(recs))
-    schedule = fit_fuel_schedule(samples)
+    schedule = fit_fuel_schedule(samples, {k: tc[k] for k in FUEL_KEYS})
     zero = {k: [0.0, 0.0, 0.0, 0.0] for k in corr.CORRECTED}
     cfg = with_trend(config, {**schedule.table(), "correction": zero})
     records = [r for p in paths for r in healthy_runs(replay_trend(p, cfg)[0])]
