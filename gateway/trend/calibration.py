@@ -78,10 +78,15 @@ class TrendCalibration:
     n_cycles: int
     sources: list[str] = field(default_factory=list)
 
+    def coefficients(self) -> dict[str, list[float]]:
+        """[trend.correction] of every corrected parameter (zeros where none was fitted: a type file must
+        not inherit another type's corrections)."""
+        return {k: [float(v) for v in self.corrections[k].coefficients] if k in self.corrections else [0.0] * 4
+                for k in corr.CORRECTED}
+
     def table(self) -> dict:
         """The [trend] table (schedule and corrections) as a config override."""
-        return {**self.schedule.table(),
-                "correction": {k: [float(v) for v in c.coefficients] for k, c in self.corrections.items()}}
+        return {**self.schedule.table(), "correction": self.coefficients()}
 
     def report(self) -> list[str]:
         """Human-readable lines: the schedule, and per parameter its scatter and its corrections."""
@@ -91,6 +96,8 @@ class TrendCalibration:
                  + (f"; kept from the configuration, the logs cannot tell: {', '.join(s.kept)})" if s.kept else ")"),
                  f"trend: residual scatter over {self.n_cycles} healthy cycles (sd): given config -> fitted "
                  f"schedule -> corrected"]
+        if not self.corrections:
+            lines.append("  no correction fitted: too few cycles with steady running (corrections written as 0)")
         for k, c in self.corrections.items():
             u = UNITS[k]
             given = "-" if c.scatter_given is None else f"{c.scatter_given:.3g}"
@@ -109,8 +116,8 @@ class TrendCalibration:
         lines += [f"{k} = {float(v)!r}" for k, v in self.schedule.table().items()]
         lines += ["", "[trend.correction]",
                   "# per K of inlet temperature, per km of pressure altitude, per kW of load, per % of bleed"]
-        for k, c in self.corrections.items():
-            lines.append(f"{k} = [{', '.join(repr(float(v)) for v in c.coefficients)}]")
+        for k, c in self.coefficients().items():
+            lines.append(f"{k} = [{', '.join(repr(v) for v in c)}]")
         lines += ["", "# Limits are per APU type: the forecast refuses this file until [trend.limits] holds the",
                   "# type's own (from its maintenance manual), e.g.:",
                   "# [trend.limits]", "# egt_running_limit_k = ...", "# egt_start_limit_k = ...",
@@ -237,9 +244,7 @@ def calibrate_trend_logs(paths, config: dict) -> TrendCalibration:
     schedule = fit_fuel_schedule(samples, {k: tc[k] for k in FUEL_KEYS})
     zero = {k: [0.0, 0.0, 0.0, 0.0] for k in corr.CORRECTED}
     cfg = with_trend(config, {**schedule.table(), "correction": zero})
+    # fewer than 2 cycles with enough steady running: no correction (zeros, the report shows none)
     records = [r for p in paths for r in healthy_runs(replay_trend(p, cfg)[0])]
-    if len(records) < 2:
-        raise UsageError(f"{', '.join(map(str, paths))}: only {len(records)} cycle(s) with steady running: the "
-                         f"trend calibration needs healthy cycles spread over ambient, altitude and load")
     corrections = fit_corrections(records, ref_load, ref_bleed, given)
     return TrendCalibration(schedule, corrections, len(records), [str(Path(p)) for p in paths])
