@@ -30,7 +30,8 @@ def test_calibrate_writes_a_type_file_that_loads_as_a_config(logs, tmp_path, cap
     assert "no held-out check" in err                    # said, not silent
     assert "unit-to-unit spread" in err                  # the fit quality per component is printed
     t = tomllib.loads(out.read_text())
-    assert set(t) == {"model", "ekf", "classifier", "reference"}
+    assert set(t) == {"model", "ekf", "classifier", "reference", "trend"}
+    assert "trend.limits" in err                           # limits are the type's: asked for, not defaulted
     assert t["reference"]["calibrated"] is True
     assert 49000 < t["model"]["n_ref"] < 52000           # the rated speed is fitted (the bench type: 50,500)
     cfg = load_config(out)

@@ -8,7 +8,8 @@
        ([reference], gateway.calibration.reference_fit) and the within-run signature's healthy spread
        ([classifier] healthy_sigma);
     4. refuse logs whose unit offset is far outside the others' (they do not look healthy);
-    5. the held-out logs through the diagnosis with the result: a fault raised there is a false alarm,
+    5. the trend's reference schedules and ambient corrections (gateway.trend.calibration);
+    6. the held-out logs through the diagnosis with the result: a fault raised there is a false alarm,
        and the spreads are widened (x widen) until none is, at most max_widen times; the rate is reported.
 
 The result is a TOML type file for --config (run, replay, evaluate, trend). Nothing here knows the
@@ -42,6 +43,7 @@ class Calibration:
     held_out_alarms: int = 0
     held_out_hours: float = 0.0
     widened: int = 0
+    trend_toml: str = ""                # the trend's schedules and ambient corrections (gateway.trend.calibration)
 
 
 def _check_logs(paths: list, runs: list, cfg: dict, min_steady_s: float) -> None:
@@ -143,6 +145,13 @@ def calibrate_type(paths: list, cfg: dict, hold_out: int = 4, widen: float = 1.3
               "reference": _reference_table(steady, start, cfg1["reference"])}
     quality += _quality_lines(steady, start, tables)
     out = Calibration(tables, paths, fit, held, quality, warnings)
+    progress("trend schedules and ambient corrections")
+    from gateway.trend.calibration import calibrate_trend_logs
+    trend = calibrate_trend_logs(paths, load_config(None, _merge(cfg, {"model": model})))
+    out.trend_toml = trend.toml()
+    out.quality += trend.report()
+    out.warnings.append("the type's limits are not fitted: add a [trend.limits] table for this type before "
+                        "forecasting with this file (apugw trend show says which are missing)")
     if held:
         for k in range(max_widen + 1):
             progress(f"held-out check {k + 1}: {len(held)} logs")
@@ -193,7 +202,7 @@ def type_toml(cal: Calibration) -> str:
         lines.append(f"[{table}]")
         for k, v in cal.tables[table].items():
             lines.append(f"{k} = {_toml_value(v)}")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + cal.trend_toml
 
 
 def _toml_value(v) -> str:
