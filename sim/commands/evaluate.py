@@ -57,6 +57,45 @@ def _work(spec_and_traces):
     return run_cycle(spec, _PROTO, _CFG, traces=traces)
 
 
+def _work_on(cfg, proto, spec_and_traces):
+    """A cycle as a Dask task: its worker has no initializer, so the configuration and protocol come
+    with it (a few kB; the same run_cycle, so the same result as a pool process or this one)."""
+    from sim.experiment import run_cycle
+    spec, traces = spec_and_traces
+    return run_cycle(spec, proto, cfg, traces=traces)
+
+
+class _DaskCycles:
+    """The cycles on the fleet's Dask engine (gateway.fleet.engine: --scheduler, or a LocalCluster of
+    --jobs single-threaded workers), as a concurrent.futures executor: submit(_work, job) -> Future."""
+
+    def __init__(self, args, cfg, proto):
+        from gateway.fleet.engine import dask_client
+        self._ctx = dask_client(workers=args.jobs, scheduler=args.scheduler)
+        self._cfg, self._proto = cfg, proto
+
+    def __enter__(self):
+        client = self._ctx.__enter__()
+        self._ex = client.get_executor(pure=False)
+        self._cfg = client.scatter(self._cfg, broadcast=True)     # once to every worker, not per cycle
+        return self
+
+    def submit(self, _fn, job):
+        return self._ex.submit(_work_on, self._cfg, self._proto, job)
+
+    def __exit__(self, *exc):
+        self._ex.shutdown(wait=False)
+        return self._ctx.__exit__(*exc)
+
+
+def _cycle_executor(args, cfg, proto):
+    """Where the cycles run when not in this process: local processes (--executor pool, the default)
+    or Dask (--executor dask, or --scheduler ADDRESS)."""
+    if args.executor == "dask" or args.scheduler:
+        return _DaskCycles(args, cfg, proto)
+    return ProcessPoolExecutor(max_workers=args.jobs, initializer=_init, initargs=(cfg, proto))
+
+
 class EvaluateCommand:
     help = "reproduce the paper's experiment (120 cycles, Tables 1-2, ROC/AUC) through the CAN path, with baselines"
     description = """\
@@ -86,6 +125,11 @@ examples:
         parser.add_argument("--via-bus", action="store_true",
                             help="also pass every frame through a python-can virtual bus (slower; same result)")
         parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
+        parser.add_argument("--executor", choices=("pool", "dask"), default="pool",
+                            help="run the cycles on local processes (pool, default) or on a Dask local cluster of "
+                                 "--jobs workers (dask; pip install 'apu-gateway[fleet]')")
+        parser.add_argument("--scheduler", metavar="ADDRESS",
+                            help="run the cycles on an existing Dask cluster, tcp://HOST:PORT (implies --executor dask)")
         parser.add_argument("--out", default="out/evaluate", help="report folder (default out/evaluate)")
         parser.add_argument("--json", help="also write results.json here")
         parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -129,7 +173,7 @@ examples:
                 traces[r["spec"]["index"]] = r["traces"]
             onsets[r["spec"]["index"]] = r["labels"].get("onset_s")
 
-        if args.jobs == 1:
+        if args.jobs == 1 and args.executor == "pool" and not args.scheduler:
             _use(cfg, proto)
             old = _cycles_gc()
             try:
@@ -144,7 +188,7 @@ examples:
             # about a second) are drawn by this process while the last cycles still run on fewer
             # workers than cores, instead of after them
             jobs.sort(key=lambda j: not j[1])
-            with ProcessPoolExecutor(max_workers=args.jobs, initializer=_init, initargs=(cfg, proto)) as ex:
+            with _cycle_executor(args, cfg, proto) as ex:
                 futs = [ex.submit(_work, j) for j in jobs]
                 for k, f in enumerate(as_completed(futs)):
                     collect(f.result())

@@ -1,0 +1,79 @@
+"""The Dask engine: a client on a LocalCluster (one single-threaded worker process per core) or on an
+existing cluster (`dask scheduler` + `dask worker` processes), used by `apugw fleet` and `apugw evaluate`.
+
+    with dask_client(workers=2) as client: ...                 # LocalCluster on 127.0.0.1, random ports
+    with dask_client(scheduler="tcp://10.0.0.5:8786") as client: ...
+
+Single-threaded workers: a task is pure Python (the pipeline holds the GIL), so a second thread in a
+worker would only share its core; processes scale. The local cluster listens on 127.0.0.1 only, on
+ephemeral ports, without the dashboard (nothing else on the machine is bound or exposed).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from contextlib import contextmanager
+
+from gateway.errors import UsageError
+
+_ADDRESS = re.compile(r"^(tcp|tls)://[^\s:/]+:\d{1,5}$")
+
+
+def require_dask():
+    """The distributed package, or a UsageError telling how to install it."""
+    try:
+        import distributed
+    except ImportError:
+        raise UsageError("the fleet engine needs dask and distributed: pip install 'apu-gateway[fleet]'") from None
+    return distributed
+
+
+def check_scheduler_address(address: str) -> str:
+    a = (address or "").strip()
+    if not _ADDRESS.match(a):
+        raise UsageError(f"--scheduler {address!r}: give the scheduler's address as tcp://HOST:PORT "
+                         "(what `dask scheduler` prints, e.g. tcp://10.0.0.5:8786)")
+    return a
+
+
+def default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@contextmanager
+def dask_client(workers: int | None = None, scheduler: str | None = None, connect_timeout_s: float = 10.0):
+    """A distributed.Client on `scheduler`, or on a LocalCluster of `workers` (default: one per core)."""
+    distributed = require_dask()
+    if scheduler is not None:
+        address = check_scheduler_address(scheduler)
+        try:
+            client = distributed.Client(address, timeout=connect_timeout_s)
+        except (OSError, TimeoutError) as exc:
+            raise UsageError(f"--scheduler {address}: no Dask scheduler answers there "
+                             f"within {connect_timeout_s:g} s ({exc})") from None
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    n = default_workers() if workers is None else int(workers)
+    if n < 1:
+        raise UsageError(f"--workers {n}: must be at least 1")
+    cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                       scheduler_port=0, dashboard_address=None, silence_logs=40)
+    try:
+        client = distributed.Client(cluster)
+        try:
+            yield client
+        finally:
+            client.close()
+    finally:
+        cluster.close()
+
+
+def worker_count(client) -> int:
+    return len(client.scheduler_info().get("workers", {}))
