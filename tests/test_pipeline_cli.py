@@ -7,7 +7,7 @@ import pytest
 
 from gateway.cli import build_parser, main
 
-COMMANDS = ["run", "replay", "demo", "sim", "play", "evaluate", "report", "monitor", "faults", "dbc"]
+COMMANDS = ["run", "replay", "demo", "sim", "play", "evaluate", "report", "monitor", "faults", "dbc", "fleet"]
 
 
 def test_every_subcommand_is_registered_and_loads():
@@ -25,7 +25,8 @@ DOCUMENTED_OPTIONS = {
     "report": ["--out"],
     "monitor": ["-i", "-c"],
     "evaluate": ["--cycles", "--faulty", "--seed", "--beta", "--mismatch", "--noise-scale", "--drop-rate",
-                 "--jitter-ms", "--jobs", "--out", "--json"],
+                 "--jitter-ms", "--jobs", "--out", "--json", "--executor", "--scheduler"],
+    "fleet": ["--store", "--workers", "--scheduler", "--unit-from", "--json", "--png"],
     "sim": ["--cycles", "--degrade"],
 }
 
