@@ -130,7 +130,7 @@ def scheduler_and_worker(tmp_path):
     procs = []
     try:
         procs.append(subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
-                                       "--no-dashboard", "--scheduler-file", str(sched_file)], cwd=tmp_path,
+                                       "--no-dashboard", "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(sched_file)], cwd=tmp_path,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         deadline = time.monotonic() + 120
         while not sched_file.exists():
@@ -139,7 +139,8 @@ def scheduler_and_worker(tmp_path):
             time.sleep(0.2)
         address = json.loads(sched_file.read_text())["address"]
         procs.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", address, "--nthreads", "1",
-                                       "--nworkers", "1", "--no-dashboard", "--host", "127.0.0.1",
+                                       "--nworkers", "1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0",
+                                       "--host", "127.0.0.1",
                                        "--local-directory", str(tmp_path / "worker")], cwd=tmp_path,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         with distributed.Client(address, timeout=60) as c:

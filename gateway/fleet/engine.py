@@ -7,6 +7,9 @@ existing cluster (`dask scheduler` + `dask worker` processes), used by `apugw fl
 Single-threaded workers: a task is pure Python (the pipeline holds the GIL), so a second thread in a
 worker would only share its core; processes scale. The local cluster listens on 127.0.0.1 only, on
 ephemeral ports, without the dashboard (nothing else on the machine is bound or exposed).
+
+The workers are started with multiprocessing's spawn: a script that opens a local cluster must do it
+under `if __name__ == "__main__":` (the `apugw` console script does).
 """
 
 from __future__ import annotations
@@ -63,8 +66,10 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, connec
     n = default_workers() if workers is None else int(workers)
     if n < 1:
         raise UsageError(f"--workers {n}: must be at least 1")
+    # no dashboard; the scheduler's HTTP server (health routes) on an ephemeral port, not its default 8787
     cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                       scheduler_port=0, dashboard_address=None, silence_logs=40)
+                                       scheduler_port=0, dashboard_address=None, silence_logs=40,
+                                       scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"})
     try:
         client = distributed.Client(cluster)
         try:
