@@ -20,6 +20,12 @@ from contextlib import contextmanager
 
 from gateway.errors import UsageError
 
+# distributed samples every thread's stack every 10 ms for its dashboard's profile: measured on a 60-s
+# log's task, 1.34 CPU-s with it and 1.17 without (1.03 in a plain process; 6 tasks each, 2 runs,
+# bench machine). Nothing here reads the profile. On an existing cluster, set it in the workers'
+# environment: DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+
 _ADDRESS = re.compile(r"^(tcp|tls)://[^\s:/]+:\d{1,5}$")
 
 
@@ -66,10 +72,13 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, connec
     n = default_workers() if workers is None else int(workers)
     if n < 1:
         raise UsageError(f"--workers {n}: must be at least 1")
-    # no dashboard; the scheduler's HTTP server (health routes) on an ephemeral port, not its default 8787
-    cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                       scheduler_port=0, dashboard_address=None, silence_logs=40,
-                                       scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"})
+    import dask
+    # no dashboard; the scheduler's HTTP server (health routes) on an ephemeral port, not its default 8787;
+    # the workers (their nannies pass them this configuration) without the statistical profiler
+    with dask.config.set(WORKER_CONFIG):
+        cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                           scheduler_port=0, dashboard_address=None, silence_logs=40,
+                                           scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"})
     try:
         client = distributed.Client(cluster)
         try:

@@ -53,6 +53,7 @@ class LogResult:
     first_t: float | None = None
     last_t: float | None = None
     wall_s: float = 0.0
+    cpu_s: float = 0.0                 # this task's CPU time in its worker process
     worker_max_rss_mb: float = 0.0
     worker: str = ""
     failure: str | None = None         # why the log could not be used; None: it was
@@ -114,7 +115,7 @@ def _max_rss_mb() -> float:
 
 def replay_log(task: LogTask, config_path: str | None = None, dbc_path: str | None = None) -> LogResult:
     """One log -> LogResult (see the module docstring). Never raises for a bad log."""
-    wall0 = time.perf_counter()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     res = LogResult(path=task.path, unit=task.unit, worker=f"{os.uname().nodename}:{os.getpid()}")
     try:
         db, cfg = load_worker_inputs(config_path, dbc_path)
@@ -126,6 +127,7 @@ def replay_log(task: LogTask, config_path: str | None = None, dbc_path: str | No
     if res.failure is not None:
         res.trend_records, res.fault_events, res.active_faults = [], [], []
     res.wall_s = time.perf_counter() - wall0
+    res.cpu_s = time.process_time() - cpu0
     res.worker_max_rss_mb = _max_rss_mb()
     return res
 
