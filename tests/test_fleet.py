@@ -13,6 +13,7 @@ import contextlib
 import io
 import json
 import shutil
+import socket
 import sqlite3
 import struct
 import subprocess
@@ -123,9 +124,10 @@ def test_fleet_on_a_local_cluster_equals_the_serial_replays(fleet, tmp_path):
     assert store_rows(store) == store_rows(fleet["serial"])
 
 
-@pytest.fixture
-def scheduler_and_worker(tmp_path):
+@pytest.fixture(scope="module")
+def scheduler_and_worker(tmp_path_factory):
     """`dask scheduler` and one `dask worker` as processes on 127.0.0.1, ephemeral ports; the address."""
+    tmp_path = tmp_path_factory.mktemp("dask")
     sched_file = tmp_path / "scheduler.json"
     procs = []
     try:
@@ -236,16 +238,24 @@ def test_natural_cycle_order_and_usage_errors(tmp_path, capsys):
     assert main(["fleet", str(tmp_path), "--workers", "0"]) == 2
     assert main(["fleet", str(tmp_path), "--scheduler", "10.0.0.5"]) == 2
     assert "tcp://HOST:PORT" in capsys.readouterr().err
+    with socket.socket() as s:                                     # a free port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert main(["fleet", str(tmp_path / "SN1"), "--scheduler", f"tcp://127.0.0.1:{port}",
+                 "--store", str(tmp_path / "t.sqlite")]) == 2
+    assert f"tcp://127.0.0.1:{port}: no Dask scheduler answers there" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:                          # --workers and --scheduler exclude each other
         main(["fleet", str(tmp_path), "--workers", "1", "--scheduler", "tcp://127.0.0.1:1"])
     assert exc.value.code == 2
 
 
-def test_evaluate_on_dask_equals_the_serial_run(tmp_path):
-    """The evaluation's cycles on the Dask engine (a local cluster of 2) give the serial run's results."""
+def test_evaluate_on_dask_equals_the_serial_run(tmp_path, scheduler_and_worker):
+    """The evaluation's cycles on the Dask engine (a local cluster of 2, and the scheduler and worker
+    processes) give the serial run's results."""
     common = ["evaluate", "--cycles", "3", "--faulty", "1", "--duration", "40", "--seed", "11", "--no-figures"]
     assert _quiet(common + ["--jobs", "1", "--out", str(tmp_path / "serial")])[0] == 0
-    assert _quiet(common + ["--jobs", "2", "--executor", "dask", "--out", str(tmp_path / "dask")])[0] == 0
-    a, b = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("serial", "dask"))
-    assert a.pop("wall_s") > 0 and b.pop("wall_s") > 0
-    assert len(a["cycles"]) == 3 and a == b
+    assert _quiet(common + ["--jobs", "2", "--executor", "dask", "--out", str(tmp_path / "local")])[0] == 0
+    assert _quiet(common + ["--scheduler", scheduler_and_worker, "--out", str(tmp_path / "cluster")])[0] == 0
+    a, b, c = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("serial", "local", "cluster"))
+    assert a.pop("wall_s") > 0 and b.pop("wall_s") > 0 and c.pop("wall_s") > 0
+    assert len(a["cycles"]) == 3 and a == b == c

@@ -79,7 +79,7 @@ examples:
 
     def run(self, args) -> int:
         from gateway.fleet.client import find_logs, make_tasks, run_fleet
-        from gateway.fleet.engine import check_scheduler_address, dask_client, require_dask, worker_count
+        from gateway.fleet.engine import check_scheduler_address, check_workers, dask_client, require_dask
         from gateway.trend.store import TrendStore
         _db, dbc_path, cfg = load_inputs(args)       # bad DBC or config: said now, before any cluster
         require_dask()
@@ -94,7 +94,7 @@ examples:
         dbc = str(Path(dbc_path).resolve())
         wall0 = time.perf_counter()
         with TrendStore(args.store) as store, dask_client(args.workers, args.scheduler) as client:
-            n_workers = worker_count(client)
+            n_workers = check_workers(client)
             print(f"apugw fleet: {len(tasks)} logs on {n_workers} worker(s) "
                   f"({args.scheduler or 'local cluster'})", file=sys.stderr)
             progress = _Progress(len(tasks), args.progress_every)

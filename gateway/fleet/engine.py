@@ -91,3 +91,26 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, connec
 
 def worker_count(client) -> int:
     return len(client.scheduler_info().get("workers", {}))
+
+
+def _gateway_version() -> str:
+    from gateway import __version__
+    return __version__
+
+
+def check_workers(client) -> int:
+    """The number of workers, after checking each runs this apu-gateway version (a worker without
+    the package, or with another version, would fail every task or diagnose differently)."""
+    from gateway import __version__
+    try:
+        found = client.run(_gateway_version)
+    except Exception as exc:  # the function cannot even be unpickled where gateway is missing
+        raise UsageError(f"the cluster's workers cannot run apu-gateway: {type(exc).__name__}: {exc}; "
+                         "install apu-gateway[fleet] in every worker's Python") from None
+    if not found:
+        raise UsageError("the cluster has no workers (start some: dask worker tcp://HOST:PORT)")
+    other = {w: v for w, v in found.items() if v != __version__}
+    if other:
+        raise UsageError(f"workers run another apu-gateway than this {__version__}: "
+                         + ", ".join(f"{w} {v}" for w, v in sorted(other.items())))
+    return len(found)
