@@ -75,9 +75,15 @@ class _DaskCycles:
         self._cfg, self._proto = cfg, proto
 
     def __enter__(self):
+        from gateway.fleet.engine import check_workers
         client = self._ctx.__enter__()
-        self._ex = client.get_executor(pure=False)
-        self._cfg = client.scatter(self._cfg, broadcast=True)     # once to every worker, not per cycle
+        try:
+            check_workers(client)                                  # apu-gateway there, this version
+            self._ex = client.get_executor(pure=False)
+            self._cfg = client.scatter(self._cfg, broadcast=True)  # once to every worker, not per cycle
+        except BaseException:
+            self._ctx.__exit__(*sys.exc_info())
+            raise
         return self
 
     def submit(self, _fn, job):
