@@ -58,10 +58,11 @@ def _work(job):
     return run_cycle(spec, _PROTO, _CFG, traces=traces, history=history)
 
 
-def _run_jobs(jobs: list, cfg, proto, n_jobs: int, on_result, label: str) -> None:
-    """Every job through _work, on n_jobs processes (1: in this one); on_result(result) as each ends."""
+def _run_jobs(jobs: list, cfg, proto, args, on_result, label: str) -> None:
+    """Every job through _work, in this process (--jobs 1 on the pool) or on _cycle_executor's;
+    on_result(result) as each ends."""
     wall0 = time.perf_counter()
-    if n_jobs == 1:
+    if args.jobs == 1 and args.executor == "pool" and not args.scheduler:
         _use(cfg, proto)
         old = _cycles_gc()
         try:
@@ -72,7 +73,7 @@ def _run_jobs(jobs: list, cfg, proto, n_jobs: int, on_result, label: str) -> Non
             gc.unfreeze()
             gc.set_threshold(*old)
         return
-    with ProcessPoolExecutor(max_workers=n_jobs, initializer=_init, initargs=(cfg, proto)) as ex:
+    with _cycle_executor(args, cfg, proto) as ex:
         futs = [ex.submit(_work, j) for j in jobs]
         for k, f in enumerate(as_completed(futs)):
             on_result(f.result())
@@ -126,6 +127,51 @@ def unit_histories(results: list[dict], units: int):
     return hist
 
 
+def _work_on(cfg, proto, job):
+    """A cycle as a Dask task: its worker has no initializer, so the configuration and protocol come
+    with it (a few kB; the same run_cycle, so the same result as a pool process or this one)."""
+    from sim.experiment import run_cycle
+    spec, traces, history = job
+    return run_cycle(spec, proto, cfg, traces=traces, history=history)
+
+
+class _DaskCycles:
+    """The cycles on the fleet's Dask engine (gateway.fleet.engine: --scheduler, or a LocalCluster of
+    --jobs single-threaded workers), as a concurrent.futures executor: submit(_work, job) -> Future."""
+
+    def __init__(self, args, cfg, proto):
+        from gateway.fleet.engine import dask_client
+        self._ctx = dask_client(workers=args.jobs, scheduler=args.scheduler)
+        self._cfg, self._proto = cfg, proto
+
+    def __enter__(self):
+        from gateway.fleet.engine import check_workers
+        client = self._ctx.__enter__()
+        try:
+            check_workers(client)                                  # apu-gateway there, this version
+            self._ex = client.get_executor(pure=False)
+            self._cfg = client.scatter(self._cfg, broadcast=True)  # once to every worker, not per cycle
+        except BaseException:
+            self._ctx.__exit__(*sys.exc_info())
+            raise
+        return self
+
+    def submit(self, _fn, job):
+        return self._ex.submit(_work_on, self._cfg, self._proto, job)
+
+    def __exit__(self, *exc):
+        self._ex.shutdown(wait=False)
+        return self._ctx.__exit__(*exc)
+
+
+def _cycle_executor(args, cfg, proto):
+    """Where the cycles run when not in this process: local processes (--executor pool, the default)
+    or Dask (--executor dask, or --scheduler ADDRESS)."""
+    if args.executor == "dask" or args.scheduler:
+        return _DaskCycles(args, cfg, proto)
+    return ProcessPoolExecutor(max_workers=args.jobs, initializer=_init, initargs=(cfg, proto))
+
+
 class EvaluateCommand:
     help = "reproduce the paper's experiment (120 cycles, Tables 1-2, ROC/AUC) through the CAN path, with baselines"
     description = """\
@@ -167,6 +213,11 @@ examples:
                             help="first calibrate the gateway on N healthy cycles of the type (seeds apart from the "
                                  "test seeds) with `apugw calibrate`, then evaluate with the type file it wrote")
         parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
+        parser.add_argument("--executor", choices=("pool", "dask"), default="pool",
+                            help="run the cycles on local processes (pool, default) or on a Dask local cluster of "
+                                 "--jobs workers (dask; pip install 'apu-gateway[fleet]')")
+        parser.add_argument("--scheduler", metavar="ADDRESS",
+                            help="run the cycles on an existing Dask cluster, tcp://HOST:PORT (implies --executor dask)")
         parser.add_argument("--out", default="out/evaluate", help="report folder (default out/evaluate)")
         parser.add_argument("--json", help="also write results.json here")
         parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -212,7 +263,7 @@ examples:
         history_results: list[dict] = []
         if proto.units > 0 and proto.history > 0:
             hist_specs = draw_history(proto)
-            _run_jobs([(h, False, None) for h in hist_specs], cfg, proto, args.jobs, history_results.append,
+            _run_jobs([(h, False, None) for h in hist_specs], cfg, proto, args, history_results.append,
                       "history")
             sys.stderr.write("\n")
         histories = unit_histories(history_results, proto.units) if proto.units > 0 else {}
@@ -229,7 +280,7 @@ examples:
                 traces[r["spec"]["index"]] = r["traces"]
             onsets[r["spec"]["index"]] = r["labels"].get("onset_s")
 
-        _run_jobs(jobs, cfg, proto, args.jobs, collect, "cycles")
+        _run_jobs(jobs, cfg, proto, args, collect, "cycles")
         sys.stderr.write("\n")
         results.sort(key=lambda r: r["spec"]["index"])
         report = aggregate(results, proto, cfg, 0.0)
