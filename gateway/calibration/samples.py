@@ -55,10 +55,10 @@ def collect(path, config: dict, problems: list | None = None) -> list[LogSamples
         run = runs[-1]
         if run and (m.t < run[-1][0] or m.t - run[-1][0] > max_gap):
             runs.append([])
-        ul = d._ul
+        ul = d.held_inputs
         x = step.state
         theta = np.append(x[5:11], x[3]) * inv_scale
-        runs[-1].append((m.t, ul[0], ul[8], operating_point(ul[3], ul[4], d._oil_temp, ul[6], ul[7]), theta,
+        runs[-1].append((m.t, ul[0], ul[8], operating_point(ul[3], ul[4], d.oil_temp_c, ul[6], ul[7]), theta,
                          d.signature.settled(m.t), step.signature, 1.0 - step.posterior_list[0]))
 
     pipe.observers.append(observe)

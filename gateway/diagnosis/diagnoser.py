@@ -178,6 +178,17 @@ class Diagnoser:
     def set_comm_ok(self, ok: bool, t: float) -> None:
         self.alarms.set_comm_ok(ok, t)
 
+    @property
+    def held_inputs(self) -> list[float]:
+        """The inputs the last step used (INPUT_NAMES order, each the last valid value), then the time
+        since the start began (s, < 0 when not starting). Read only."""
+        return self._ul
+
+    @property
+    def oil_temp_c(self) -> float:
+        """The oil temperature the reference's last step used (the last valid value) [degC]."""
+        return self._oil_temp
+
     def _initialise_channels(self, y: np.ndarray, valid: np.ndarray) -> None:
         """Start each physical state at its first valid measurement (the filter then converges)."""
         new = valid & ~self._initialised
