@@ -32,7 +32,7 @@ from hypothesis import strategies as st
 from gateway.codec.e2e import crc8h2f, protect
 from gateway.contract import ECU_MESSAGES, e2e_data_id
 from gateway.pipeline import CollectingSink
-from test_reliability_helpers import (DB, GW_IDS, MSG, engine_faults, feed, raised, frame_key, healthy_frames,
+from test_reliability_helpers import (CFG_TYPE, DB, GW_IDS, MSG, engine_faults, feed, raised, frame_key, healthy_frames,
                                       mcap_round_trip, new_pipeline, steady_frames)
 
 ENGINE_STATES = {"CAUTION", "WARNING"}
@@ -741,7 +741,7 @@ def sim_cycle(seed: int) -> tuple[list[can.Message], list[dict]]:
     if seed not in _SIM_CACHE:
         from sim.scenario import random_scenario, run_scenario
         frames = run_scenario(random_scenario(seed, duration_s=40.0)).frames
-        p = new_pipeline(CollectingSink(keep_frames=False, topics={"/apu/health"}))
+        p = new_pipeline(CollectingSink(keep_frames=False, topics={"/apu/health"}), CFG_TYPE)
         feed(p, frames)
         _SIM_CACHE[seed] = (frames, engine_faults(p.sink.records.get("/apu/health", [])))
     return _SIM_CACHE[seed]
@@ -791,7 +791,7 @@ def test_a_fully_loaded_bus_changes_no_decision_and_loses_no_frame():
     assert n > 70 * 7000                 # the bus is loaded
 
     def health(frames):
-        p = new_pipeline(CollectingSink(topics={"/apu/health", "/gateway/stats"}))
+        p = new_pipeline(CollectingSink(topics={"/apu/health", "/gateway/stats"}), CFG_TYPE)
         feed(p, frames)
         return p.sink.records["/apu/health"], stats_of(p), [m for m, d in p.sink.frames if d == "rx"]
 

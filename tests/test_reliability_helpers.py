@@ -24,7 +24,12 @@ from gateway.contract import ECU_MESSAGES, e2e_data_id, load_database
 from gateway.pipeline import CollectingSink, Pipeline
 
 DB = load_database()
-CFG = load_config()
+# The hand-made steady traffic below (STEADY) is a made-up unit, not a healthy unit of the shipped type
+# (its vibration alone is ~3 scales above the type's): the type's reference would rightly call it degraded.
+# These tests are about what bad frames do, so they diagnose it within the run only; the simulated cycles
+# (sim_available) are healthy units of the type and are diagnosed with the whole configuration (CFG_TYPE).
+CFG_TYPE = load_config()
+CFG = load_config(None, {"reference": {"calibrated": False}})
 MSG = {n: DB.get_message_by_name(n) for n in ECU_MESSAGES}
 ECU_IDS = {n: MSG[n].frame_id for n in ECU_MESSAGES}
 PERIOD = {"APU_EngineData1": 0.010, "APU_EngineData2": 0.020, "APU_Control": 0.050, "APU_Ambient": 0.100}
