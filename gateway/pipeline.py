@@ -42,6 +42,7 @@ from gateway.diagnosis import Diagnoser
 from gateway.estimation.model import STATE_NAMES
 from gateway.faults import FaultCatalogue
 from gateway.faults import dm1 as dm1_codec
+from gateway.maintenance import MaintenanceNode
 from gateway.recording import schemas
 from gateway.recording.jsontext import RecordText
 from gateway.trend.monitor import TrendMonitor
@@ -130,10 +131,11 @@ def _named(names, values) -> dict:
 
 class Pipeline:
     def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus",
-                 trend: bool = True):
+                 trend: bool = True, history=None, unit: str | None = None):
         """listen_only: transmit nothing (and encode nothing: the frames would go nowhere).
         trend: run the TrendMonitor (/apu/trend, /apu/forecast); off where nothing reads them
-        (the evaluation scores the diagnosis of single cycles)."""
+        (the evaluation scores the diagnosis of single cycles).
+        history: the unit's FaultHistory (gateway.maintenance.history) or None; unit: its serial number."""
         self.db = db
         self.config = config
         self._text = RecordText(STATE_NAMES, MEASURED_NAMES, INPUT_NAMES, HYPOTHESES, AUX_NAMES, MODES)
@@ -183,6 +185,13 @@ class Pipeline:
         self.trend = TrendMonitor(config, sink) if trend else None
         if self.trend is not None:
             self.observers.append(self.trend.on_step)
+        # the J1939 maintenance node: DM2/DM4, requests, clears, the cycle summary, the fault history
+        self.maintenance = MaintenanceNode(config, self.catalogue, self.diagnoser.alarms,
+                                           lambda topic, t, obj: self._sink.json(topic, t, obj), self.event,
+                                           history=history, unit=unit)
+        for topic, schema in self.maintenance.channels().items():
+            self._sink.add_channel(topic, schema)
+        self.observers.append(self.maintenance.on_step)
 
     # -- setup --------------------------------------------------------------------------------
     @property
@@ -253,6 +262,9 @@ class Pipeline:
         if msg.is_remote_frame:
             st.errors["remote_frame"] += 1
             return self._schedule(now)
+        if msg.is_extended_id and self.maintenance.wants(msg.arbitration_id):
+            return self._maintenance_out(t, self.maintenance.on_frame(t, msg.arbitration_id, bytes(msg.data))) \
+                + self._schedule(self.now)
         key = (msg.arbitration_id, msg.is_extended_id)   # one tuple for both lookups
         if key in self.own_ids:
             st.clashes += 1
@@ -313,7 +325,17 @@ class Pipeline:
         """Time passes with no frame (live): notices a silent ECU and keeps the periodic frames going."""
         if now > self.now:
             self.now = now
-        return self._schedule(self.now)
+        return self._maintenance_out(self.now, self.maintenance.poll(self.now)) + self._schedule(self.now)
+
+    def _maintenance_out(self, t: float, frames: list[tuple[int, bytes]]) -> list[can.Message]:
+        """The maintenance node's frames to send; DM1 again at once when it reset the alarm latch."""
+        out = self._emit(lambda: [can.Message(timestamp=t, arbitration_id=i, is_extended_id=True, data=d, is_rx=False)
+                                  for i, d in frames]) if frames else []
+        if self.maintenance.alarms_reset:
+            self.maintenance.alarms_reset = False
+            self.dm1_codes = ()
+            out.extend(self._send_dm1(t))
+        return out
 
     # -- stages ---------------------------------------------------------------------------------
     def _update_comm(self, t: float) -> None:
@@ -373,6 +395,8 @@ class Pipeline:
         if codes != self.dm1_codes:
             self.dm1_codes = codes
             out.extend(self._send_dm1(step.t))
+        if self.maintenance.sessions or self.maintenance.alarms_reset:
+            out.extend(self._maintenance_out(step.t, self.maintenance.poll(step.t)))
         return out
 
     def _measurement_record(self, m) -> dict:
@@ -568,4 +592,5 @@ class Pipeline:
         if self.now != -math.inf:
             if self.trend is not None:
                 self.trend.finish(self.now)
+            self.maintenance.finish(self.now)
             self._sink.json("/gateway/stats", self.now, self.stats_record(self.now))

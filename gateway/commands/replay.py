@@ -11,6 +11,8 @@ from gateway.errors import UsageError
 from gateway.pipeline import Pipeline
 from gateway.runtime.replay import replay_file
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+from gateway.maintenance.history import DEFAULT_HISTORY, FaultHistory
+from gateway.maintenance.report import cycle_lines
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
 
 
@@ -55,6 +57,8 @@ examples:
         parser.add_argument("--json", action="store_true", help="print the timeline as JSON lines")
         parser.add_argument("--unit", help="APU serial number: the replay's trend records go into the trend store")
         parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
+        parser.add_argument("--history", help="fault history of --unit (default logs/faults.sqlite; see "
+                                              "`apugw faults history`)")
 
     def run(self, args) -> int:
         db, dbc_path, cfg = load_inputs(args)
@@ -65,9 +69,16 @@ examples:
             raise UsageError(f"{src}: no such file")
         if args.log and Path(args.log).resolve() == src.resolve():
             raise UsageError(f"--log {args.log}: would overwrite the file being replayed")
-        log = open_log(args.log, dbc_path, cfg, {"mode": "replay", "source": str(src), "unit": args.unit or ""})
+        history = FaultHistory(args.history or DEFAULT_HISTORY, args.unit) if args.unit else None
+        try:
+            log = open_log(args.log, dbc_path, cfg, {"mode": "replay", "source": str(src), "unit": args.unit or ""})
+        except BaseException:
+            if history is not None:
+                history.close()
+            raise
         timeline = TimelineSink()
-        pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline), ts_source="recorded")
+        pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline), ts_source="recorded",
+                            history=history, unit=args.unit)
         pipeline.log = log
         try:
             res = replay_file(src, pipeline, realtime=args.realtime, include_tx=args.include_tx)
@@ -80,6 +91,8 @@ examples:
         finally:
             if log is not None:
                 log.close()
+            if history is not None:
+                history.close()
         for p in res.problems:
             print(f"apugw replay: {p}", file=sys.stderr)
         t0 = res.first_t or 0.0
@@ -87,8 +100,12 @@ examples:
             import json
             for h in timeline.health:
                 print(json.dumps(dict(h, t_rel=h["t"] - t0)))
+            for s in pipeline.maintenance.summaries:
+                print(json.dumps(dict(s, kind="cycle_summary")))
         else:
             for line in timeline.lines(t0, _forecast_lines(pipeline.trend.events())):
+                print(line)
+            for line in cycle_lines(pipeline.maintenance.summaries, t0):
                 print(line)
         if args.unit and res.frames:
             source = log_source_key(src) if src.suffix == ".mcap" else "file-sha256:" + _sha256(src)

@@ -11,6 +11,8 @@ from gateway.commands.common import add_common_arguments, default_log_path, load
 from gateway.pipeline import Pipeline
 from gateway.runtime.live import StopFlag, run_live, tune_socketcan
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+from gateway.maintenance.history import DEFAULT_HISTORY, FaultHistory
+from gateway.maintenance.report import cycle_lines
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
 
 
@@ -37,6 +39,8 @@ examples:
         parser.add_argument("--unit", help="APU serial number: recorded in the log, and the run's trend records go "
                                            "into the trend store (see `apugw trend`)")
         parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
+        parser.add_argument("--history", help="fault history of --unit (default logs/faults.sqlite; see "
+                                              "`apugw faults history`)")
         parser.add_argument("-q", "--quiet", action="store_true", help="no timeline on stdout")
 
     def run(self, args) -> int:
@@ -45,19 +49,28 @@ examples:
             check_unit(args.unit)
         kw = bus_kwargs(args)
         log_path = None if args.no_log else (args.log or default_log_path("run"))
-        # the log first: an unwritable path is found before anything touches the bus
-        log = open_log(log_path, dbc_path, cfg, {"mode": "live", "bus": repr(kw), "unit": args.unit or "",
-                                                 "listen_only": str(args.listen_only)})
+        # the history and the log first: an unusable path is found before anything touches the bus
+        history = FaultHistory(args.history or DEFAULT_HISTORY, args.unit) if args.unit else None
+        try:
+            log = open_log(log_path, dbc_path, cfg, {"mode": "live", "bus": repr(kw), "unit": args.unit or "",
+                                                     "listen_only": str(args.listen_only)})
+        except BaseException:
+            if history is not None:
+                history.close()
+            raise
         try:
             bus = open_bus(**kw)
         except BaseException:
             if log is not None:  # nothing was recorded: leave no empty log behind
                 log.close()
                 Path(log.path).unlink(missing_ok=True)
+            if history is not None:
+                history.close()
             raise
         timeline = TimelineSink()
         sink = TeeSink(log if log is not None else NullSink(), timeline)
-        pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus")
+        pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus", history=history,
+                            unit=args.unit)
         pipeline.log = log
         info = tune_socketcan(bus)
         first = [bus]
@@ -91,7 +104,12 @@ examples:
         finally:
             if log is not None:
                 log.close()
+            if history is not None:
+                history.close()
         idle()
+        if not args.quiet:
+            for line in cycle_lines(pipeline.maintenance.summaries):
+                print(line, flush=True)
         if args.unit:
             source = log_source_key(log_path) if log is not None else f"live:{kw}:{time.time_ns()}"
             with TrendStore(args.store or DEFAULT_STORE) as store:

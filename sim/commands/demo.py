@@ -11,6 +11,7 @@ import can
 from gateway.commands.common import add_common_arguments, default_log_path, load_inputs, open_log
 from gateway.errors import UsageError
 from gateway.evaluation.rmse import rmse_table
+from gateway.maintenance.report import cycle_lines, faults_in
 from gateway.pipeline import CollectingSink, Pipeline
 from gateway.recording import schemas
 from gateway.runtime.sinks import TeeSink, TimelineSink
@@ -135,7 +136,12 @@ examples:
                       f"{verdict}", file=out)
         else:
             print("  diagnosis: no fault raised" + ("" if fault == "healthy" else f" (MISSED {fault})"), file=out)
-        print(f"  final health state {pipeline.health_state}", file=out)
+        faults = faults_in(pipeline.maintenance.summaries)
+        print(f"  final health state {pipeline.health_state}; "
+              + (f"active in the cycle: {', '.join(faults)} (now previously active: DM2)" if faults
+                 else "no fault active in the cycle"), file=out)
+        for line in cycle_lines(pipeline.maintenance.summaries):
+            print("  " + line, file=out)
         table = rmse_table(collect.records.get("/apu/measurement", []), collect.records.get("/apu/estimate", []), truth)
         for n, r in table.items():
             print(f"  RMSE {n:13s} raw {r['raw']:9.2f}  EKF {r['ekf']:9.2f}  ({r['reduction_pct']:.1f} % lower)", file=out)
