@@ -67,7 +67,8 @@ HEALTH_STATES: tuple[str, ...] = ("NORMAL", "ADVISORY", "CAUTION", "WARNING", "S
 
 ECU_MESSAGES: tuple[str, ...] = ("APU_EngineData1", "APU_EngineData2", "APU_Control", "APU_Ambient")
 GATEWAY_MESSAGES: tuple[str, ...] = (
-    "GW_HealthStatus", "GW_FaultProbabilities", "GW_Estimates", "GW_Heartbeat", "DM1", "TP_CM_BAM", "TP_DT",
+    "GW_HealthStatus", "GW_FaultProbabilities", "GW_Estimates", "GW_Heartbeat", "DM1", "DM2", "ACKM", "TP_CM_BAM",
+    "TP_DT",
 )
 
 # Raw value that means "not available" (J1939 convention), by signal length in bits.

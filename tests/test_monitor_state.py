@@ -201,3 +201,22 @@ def test_e2e_errors_counters_rates_and_unknown_ids():
     text = "\n".join(s.render(100, now=1.0))
     assert "APU_EngineData1" in text and "100.0" in text and "0x7FF" in text
     assert "counter_lost 3" in text and "crc 1" in text and "unknown_id 1" in text
+
+
+def test_dm2_single_frame_and_by_bam_show_as_previously_active_codes_beside_dm1():
+    s = MonitorState(DB)
+    text = "\n".join(s.render(120))
+    assert "no DM2 seen" in text
+    s.update(dm1_single(520195, 1, 1, t=1.0))                                  # active: oil pressure
+    m = dm1_single(520193, 0, 4, t=1.5)
+    s.update(can.Message(timestamp=1.5, arbitration_id=0x18FECB80, is_extended_id=True, data=m.data))  # DM2
+    text = "\n".join(s.render(120))
+    active, previous = text.split("Previously active fault codes (DM2")
+    assert "SPN 520195" in active and "oil_pressure_drop" in active and "520193" not in active
+    assert "SPN 520193  FMI 0  OC 4" in previous and "egt_overtemp" in previous and "source 0x80" in previous
+    cm, *dts = bam_dm1([(520194, 7, 2), (520196, 0, 1)], 0x04, t=2.0)
+    cm = can.Message(timestamp=2.0, arbitration_id=cm.arbitration_id, is_extended_id=True,
+                     data=cm.data[:5] + bytes((0xCB, 0xFE, 0x00)))           # the BAM carries PGN 65227
+    feed(s, [cm, *dts])
+    assert [(d.spn, d.oc) for d in s.dm2_dtcs] == [(520194, 2), (520196, 1)]
+    assert [d.spn for d in s.dtcs] == [520195]                                  # DM1 untouched

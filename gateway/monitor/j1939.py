@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PGN_DM1 = 65226
+PGN_DM2 = 65227   # previously active codes: the DM1 layout
 PF_TP_CM = 0xEC
 PF_TP_DT = 0xEB
 BAM_CONTROL = 32
@@ -133,5 +134,5 @@ class BamAssembler:
         return None
 
 
-__all__ = ["PGN_DM1", "pgn_of", "source_address", "Dtc", "parse_dtc", "parse_lamps", "parse_dm1",
+__all__ = ["PGN_DM1", "PGN_DM2", "pgn_of", "source_address", "Dtc", "parse_dtc", "parse_lamps", "parse_dm1",
            "is_placeholder", "BamAssembler"]

@@ -30,7 +30,7 @@ import can
 from gateway.codec.e2e import counter_gap, crc_ok
 from gateway.contract import (AUXILIARY, HYPOTHESES, INPUTS, MEASURED, cycle_time_s, e2e_data_id,
                               load_database)
-from gateway.monitor.j1939 import PGN_DM1, BamAssembler, Dtc, parse_dm1, pgn_of
+from gateway.monitor.j1939 import PGN_DM1, PGN_DM2, BamAssembler, Dtc, parse_dm1, pgn_of
 
 ECU_PARAMETERS = MEASURED + INPUTS + AUXILIARY          # (name, message, signal, unit)
 ESTIMATE_SIGNAL = {sig + "Est": name for name, _, sig, _ in MEASURED}  # RotorSpeedEst -> rotor_speed
@@ -70,7 +70,7 @@ class MonitorState:
         self.by_id: dict[tuple[int, bool], Any] = {}
         self.j1939: dict[int, Any] = {}
         for m in self.db.messages:
-            if m.is_extended_frame and ((m.frame_id >> 16) & 0xFF in J1939_PFS or pgn_of(m.frame_id) == PGN_DM1):
+            if m.is_extended_frame and ((m.frame_id >> 16) & 0xFF in J1939_PFS or pgn_of(m.frame_id) in (PGN_DM1, PGN_DM2)):
                 self.j1939[pgn_of(m.frame_id)] = m
             else:
                 self.by_id[(m.frame_id, m.is_extended_frame)] = m
@@ -86,6 +86,9 @@ class MonitorState:
         self.lamps: dict[str, int] = {}
         self.dm1_t: float | None = None
         self.dm1_source: int | None = None
+        self.dm2_dtcs: list[Dtc] = []     # previously active codes: DM2 answers a request (ours or a tool's)
+        self.dm2_t: float | None = None
+        self.dm2_source: int | None = None
         self.errors: Counter = Counter()
         self.frames = 0
         self.first_t: float | None = None
@@ -183,7 +186,7 @@ class MonitorState:
         pgn = pgn_of(arbitration_id)
         m = self.j1939[pgn]
         self._stats(m.name, arbitration_id, cycle_time_s(m), t)
-        if pgn == PGN_DM1:
+        if pgn in (PGN_DM1, PGN_DM2):
             if len(data) < 8:
                 self.errors["dlc"] += 1
                 return
@@ -195,8 +198,11 @@ class MonitorState:
             lamps, _ = parse_dm1(data)
             d = Dtc(int(v["DTC1_SPN_Low"]) + (int(v["DTC1_SPN_High"]) << 16), int(v["DTC1_FMI"]),
                     int(v["DTC1_OC"]), int(v["DTC1_CM"]))
-            self._set_dm1(lamps, [] if (d.spn == 0 and d.fmi == 0) or (d.spn == 0x7FFFF and d.fmi == 0x1F) else [d],
-                          arbitration_id & 0xFF, t)
+            dtcs = [] if (d.spn == 0 and d.fmi == 0) or (d.spn == 0x7FFFF and d.fmi == 0x1F) else [d]
+            if pgn == PGN_DM2:
+                self._set_dm2(dtcs, arbitration_id & 0xFF, t)
+            else:
+                self._set_dm1(lamps, dtcs, arbitration_id & 0xFF, t)
             return
         before = len(self.bam.problems)
         done = self.bam.feed(t, arbitration_id, data)
@@ -206,17 +212,23 @@ class MonitorState:
         if done is None:
             return
         sa, carried, payload = done
-        if carried != PGN_DM1:
-            return  # another multi-packet PGN (DM2, ...): not shown
+        if carried not in (PGN_DM1, PGN_DM2):
+            return  # another multi-packet PGN (DM4, ...): not shown
         try:
             lamps, dtcs = parse_dm1(payload)
         except ValueError:
             self.errors["bam_malformed"] += 1
             return
-        self._set_dm1(lamps, dtcs, sa, t)
+        if carried == PGN_DM2:
+            self._set_dm2(dtcs, sa, t)
+        else:
+            self._set_dm1(lamps, dtcs, sa, t)
 
     def _set_dm1(self, lamps: dict[str, int], dtcs: list[Dtc], sa: int, t: float) -> None:
         self.lamps, self.dtcs, self.dm1_source, self.dm1_t = lamps, dtcs, sa, t
+
+    def _set_dm2(self, dtcs: list[Dtc], sa: int, t: float) -> None:
+        self.dm2_dtcs, self.dm2_source, self.dm2_t = dtcs, sa, t
 
     # ------------------------------------------------------------------------------- render
     def value(self, name: str) -> Any:
@@ -311,6 +323,17 @@ class MonitorState:
             if not self.dtcs:
                 L.append("  no active codes")
             for d in self.dtcs:
+                L.append(f"  SPN {d.spn:<7} FMI {d.fmi:<2} OC {d.oc:<3} {self._code_name(d)}")
+
+        L.append(_rule("Previously active fault codes (DM2, on request)", width))
+        if self.dm2_t is None:
+            L.append("  no DM2 seen (request it: cansend <bus> 18EAFFF9#CBFE00)")
+        else:
+            age = "" if now is None else f"   (answered {now - self.dm2_t:.1f} s ago)"
+            L.append(f"  source 0x{self.dm2_source:02X}{age}")
+            if not self.dm2_dtcs:
+                L.append("  no previously active codes")
+            for d in self.dm2_dtcs:
                 L.append(f"  SPN {d.spn:<7} FMI {d.fmi:<2} OC {d.oc:<3} {self._code_name(d)}")
 
         L.append(_rule("Frames", width))
