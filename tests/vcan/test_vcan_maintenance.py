@@ -224,9 +224,11 @@ def test_dm2_requests_nacks_and_dm11_clearing_with_can_utils(tmp_dir, dbc_path, 
     oc = {(d.spn, d.fmi): d.oc for d in dm2}
     assert next(d.oc for d in active if (d.spn, d.fmi) == code) == oc[code] + 1   # the count carried on
     assert (0, TESTER, 65235) in _acks(decoded, marks["dm11"], marks["end"])                   # ACK
-    after = [(t, d) for t, fid, d in frames if fid == 0x18FECA80 and t > marks["dm11"] + 0.05]
-    assert after and all(parse_dm1(d)[1] == [] for _, d in after), after[:3]
-    assert not [1 for t, fid, d in frames if fid == 0x1CECFF80 and t > marks["dm11"] + 0.05 and d[5:8] == b"\xca\xfe\x00"]
+    t_ack = next(t for t, fid, d in frames if fid == 0x18E8FF80 and d[0] == 0 and d[5:8] == b"\xd3\xfe\x00")
+    after = [(t, d) for t, fid, d in frames if fid == 0x18FECA80 and t >= t_ack]    # DM1 from the ACK on
+    assert len(after) >= 2 and all(parse_dm1(d)[1] == [] for _, d in after), after[:3]
+    assert after[0][0] - t_ack < 0.1                                                   # at once, then each 1 s
+    assert not [1 for t, fid, d in frames if fid == 0x1CECFF80 and t >= t_ack and d[5:8] == b"\xca\xfe\x00"]
     events = [e for e in iter_json(tmp_dir / "g2.mcap", "/gateway/events") if e["kind"] == "clear_request"]
     assert len(events) == 1 and "obeyed" in events[0]["text"] and FAULT in events[0]["text"]
     out = subprocess.run([sys.executable, "-m", "gateway", "faults", "history", "--unit", "SN17", "--history",
