@@ -15,7 +15,7 @@ def test_wheel_carries_the_dbc_and_finds_it_when_installed(tmp_path):
     assert r.returncode == 0, r.stderr
     wheel = next(out.glob("apu_gateway-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
-    for need in ("gateway/_dbc/apu.dbc", "gateway/data/gateway.toml", "gateway/data/diagnosis.toml",
+    for need in ("gateway/_dbc/apu.dbc", "gateway/data/gateway.toml", "gateway/data/diagnosis.toml", "gateway/data/faults.toml",
                  "sim/types/apu131.toml"):
         assert need in names, need
     target = tmp_path / "site"
@@ -31,4 +31,4 @@ def test_wheel_carries_the_dbc_and_finds_it_when_installed(tmp_path):
     module_file, dbc, count = r.stdout.split()
     assert module_file.startswith(str(target)) and dbc.startswith(str(target))
     assert Path(dbc).read_bytes() == (REPO / "dbc" / "apu.dbc").read_bytes()
-    assert int(count) == 11
+    assert int(count) == 13          # with DM2 and ACKM (issue 17)

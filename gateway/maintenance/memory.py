@@ -61,6 +61,7 @@ class CycleFault:
 class FaultMemory:
     def __init__(self, catalogue):
         self.catalogue = catalogue
+        self._names = tuple(e.name for e in catalogue)     # the posterior's order (HYPOTHESES)
         self.codes: dict[str, Code] = {}
         self.freeze: dict[str, object] = {}          # fault -> FreezeFrame of its first raise
         self.cycle: dict[str, CycleFault] = {}
@@ -124,7 +125,7 @@ class FaultMemory:
             vals = [abs(float(v)) for v in (sig.tolist() if hasattr(sig, "tolist") else sig)]
             vals = [v for v in vals if math.isfinite(v)]
             magnitude = max(vals) if vals else None
-        post = dict(zip(self.catalogue_names(), getattr(step, "posterior_list", None) or []))
+        post = dict(zip(self._names, getattr(step, "posterior_list", None) or []))
         for f, cf in self.cycle.items():
             if cf.end != "active":
                 continue
@@ -136,9 +137,6 @@ class FaultMemory:
             p = post.get(f)
             if p is not None and p > cf.peak_probability:
                 cf.peak_probability = float(p)
-
-    def catalogue_names(self) -> list[str]:
-        return [e.name for e in self.catalogue]
 
     # -- clearing ----------------------------------------------------------------------------
     def clear_previous(self) -> list[str]:
@@ -182,7 +180,7 @@ class FaultMemory:
         return [c for c in self._ordered() if not c.active]
 
     def _ordered(self) -> list[Code]:
-        order = {n: i for i, n in enumerate(self.catalogue_names())}
+        order = {n: i for i, n in enumerate(self._names)}
         return sorted(self.codes.values(), key=lambda c: order.get(c.fault, 99))
 
     def lamps(self) -> set[str]:
