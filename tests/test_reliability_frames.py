@@ -660,11 +660,13 @@ def test_a_burst_of_ecu_frames_all_at_one_timestamp():
 def test_frames_on_the_gateways_own_ids_are_clashes_and_never_change_what_it_sends():
     spoof = []
     t0 = TAIL[0].timestamp
-    for k, (fid, ext) in enumerate(sorted(GW_IDS) * 3):
+    ids = sorted(GW_IDS) * 3
+    gap = min(7, (len(TAIL) - 11) // len(ids))   # every spoof within TAIL, however many ids the DBC gives
+    for k, (fid, ext) in enumerate(ids):
         # a spoofed GW_HealthStatus / DM1 etc. claiming an alarm, timestamped exactly on an ECU frame so
         # the gateway's frame clock sees the same instants as without the spoofed frames
-        t = TAIL[10 + 7 * k].timestamp
-        spoof.append((10 + 7 * k, can.Message(timestamp=t, arbitration_id=fid, is_extended_id=ext,
+        t = TAIL[10 + gap * k].timestamp
+        spoof.append((10 + gap * k, can.Message(timestamp=t, arbitration_id=fid, is_extended_id=ext,
                                               data=bytes([0xFF, 0x13, 3, 3, 0x55, 0x55, 0xAA, 0xAA]),
                                               check=False)))
     frames = list(TAIL)
