@@ -188,7 +188,7 @@ class Pipeline:
         # the J1939 maintenance node: DM2/DM4, requests, clears, the cycle summary, the fault history
         self.maintenance = MaintenanceNode(config, self.catalogue, self.diagnoser.alarms,
                                            lambda topic, t, obj: self._sink.json(topic, t, obj), self.event,
-                                           history=history, unit=unit)
+                                           history=history, unit=unit, listen_only=listen_only)
         for topic, schema in self.maintenance.channels().items():
             self._sink.add_channel(topic, schema)
         self.observers.append(self.maintenance.on_step)

@@ -53,13 +53,13 @@ def cleared(t, fault, oc=1):
 class Node:
     """A MaintenanceNode with what it records and the events it tells, kept for the test to read."""
 
-    def __init__(self, allow_clear=False, history=None):
+    def __init__(self, allow_clear=False, history=None, listen_only=False):
         cfg = load_config(overrides={"faults": {"allow_clear_from_bus": allow_clear}})
         self.records, self.events = [], []
         self.latch = AlarmLatch()
         self.node = MaintenanceNode(cfg, CAT, self.latch, lambda topic, t, o: self.records.append((topic, o)),
                                     lambda t, kind, text: self.events.append((kind, text)), history=history,
-                                    unit="SN1")
+                                    unit="SN1", listen_only=listen_only)
 
     def step(self, t, events=(), mode="LOAD", signature=None, posterior=None):
         s = Step(t, list(events), signature)
@@ -244,3 +244,29 @@ def test_dm1_reply_lights_the_lamp_of_each_code_severity():
     n.step(1.0, [raised(1.0, "oil_pressure_drop")])
     lamps = parse_dm1(single(n.request(2.0, 65226))[1]).lamps
     assert lamps["red_stop"] == 1 and lamps["amber_warning"] == 0
+
+
+def test_a_listen_only_gateway_obeys_no_clear_even_when_allowed():
+    n = Node(allow_clear=True, listen_only=True)
+    n.step(1.0, [raised(1.0, "egt_overtemp")])
+    n.request(2.0, 65235, da=0x80)
+    assert n.latch.latched and [c.fault for c in n.node.memory.active()] == ["egt_overtemp"]
+    assert n.events[-1][0] == "clear_request" and "refused (listen-only)" in n.events[-1][1]
+
+
+def test_the_history_keeps_raises_clear_requests_with_their_address_and_a_restart_loads_the_counts(tmp_path):
+    from gateway.maintenance.history import FaultHistory
+    with FaultHistory(tmp_path / "h.sqlite", "SN1") as h:
+        n = Node(history=h)
+        n.step(1.0, [raised(1.0, "high_vibration", 3)])
+        n.step(2.0, [cleared(2.0, "high_vibration", 3)])
+        n.request(2.5, 65228, da=0x80)                     # DM3 refused: still an event in the history
+        n.node.finish(3.0)
+    with FaultHistory(tmp_path / "h.sqlite", "SN1") as h:
+        kinds = [(e["kind"], e["source_address"]) for e in h.events()]
+        assert kinds == [("raised", None), ("cleared", None), ("clear_request", TESTER), ("cycle_end", None)]
+        again = Node(history=h)                             # a restart on the same file
+        assert again.latch.occurrences == {"high_vibration": 3}
+        (d,) = parse_dm1(single(again.request(0.1, 65227))[1]).dtcs
+        assert (d.spn, d.oc) == (CAT["high_vibration"].spn, 3)
+        assert again.node.cycle == 2

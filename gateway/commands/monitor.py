@@ -14,7 +14,8 @@ class MonitorCommand:
 Listens on a bus and shows, decoded through the DBC from the frames alone (it works
 against any gateway on the bus, this one or another): the APU parameters (ECU frames),
 the gateway's health state and MAP hypothesis, the fault posteriors as bars, the EKF
-estimates, the active J1939 DM1 fault codes (single frame and BAM multi-packet), frame
+estimates, the active J1939 DM1 fault codes (single frame and BAM multi-packet), the
+previously active DM2 codes of any DM2 answer seen (request one: cansend vcan0 18EAFFF9#CBFE00), frame
 counts and rates per message, and errors (E2E CRC, rolling counters, DLC, unknown ids).
 
 Full screen (curses) when stdout is a terminal, `q` quits; otherwise a plain snapshot

@@ -36,8 +36,9 @@ examples:
         parser.add_argument("--no-log", action="store_true", help="do not record")
         parser.add_argument("--listen-only", action="store_true", help="transmit nothing (diagnose and log only)")
         parser.add_argument("--duration", type=float, help="stop after this many seconds")
-        parser.add_argument("--unit", help="APU serial number: recorded in the log, and the run's trend records go "
-                                           "into the trend store (see `apugw trend`)")
+        parser.add_argument("--unit", help="APU serial number: recorded in the log, the run's trend records go "
+                                           "into the trend store (see `apugw trend`), its faults into the fault "
+                                           "history (see `apugw faults history`)")
         parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
         parser.add_argument("--history", help="fault history of --unit (default logs/faults.sqlite; see "
                                               "`apugw faults history`)")

@@ -31,9 +31,11 @@ PGN_NAMES = {PGN_DM1: "DM1", PGN_DM2: "DM2", PGN_DM3: "DM3", PGN_DM4: "DM4", PGN
 
 class MaintenanceNode:
     def __init__(self, config: dict, catalogue, alarms, record, event, history=None, unit: str | None = None,
-                 address: int = tp.GATEWAY_ADDRESS):
+                 address: int = tp.GATEWAY_ADDRESS, listen_only: bool = False):
+        """listen_only: a gateway that transmits nothing cannot acknowledge, so it obeys no clear either."""
         fc = config.get("faults", {})
-        self.allow_clear = bool(fc.get("allow_clear_from_bus", False))
+        self.listen_only = listen_only
+        self.allow_clear = bool(fc.get("allow_clear_from_bus", False)) and not listen_only
         self.silence_s = float(fc.get("cycle_end_silence_s", 5.0))
         self.address, self.unit, self.history = address, unit, history
         self.alarms, self.record, self.event = alarms, record, event
@@ -181,7 +183,8 @@ class MaintenanceNode:
         how = "destination-specific" if dest else "global"
         text = (f"{which} clear request from 0x{sa:02X} ({how}): "
                 + (f"obeyed, {len(erased)} code(s) erased{': ' + ', '.join(erased) if erased else ''}"
-                   if self.allow_clear else "refused ([faults] allow_clear_from_bus is false)"))
+                   if self.allow_clear else "refused (" + ("listen-only" if self.listen_only else
+                                                           "[faults] allow_clear_from_bus is false") + ")"))
         self.event(t, "clear_request", text)
         if self.history is not None:
             self.history.event(t, self.cycle, "clear_request",
