@@ -18,7 +18,6 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -60,38 +59,59 @@ def _stop(gw):
 
 
 class ServiceTool:
-    """The service tool's own socket at 0xF9: takes an RTS/CTS transfer the gateway starts to it."""
+    """The service tool's own socket at 0xF9: sees the gateway's J1939 frames as they come (so the test
+    waits for each answer, however far behind a loaded guest runs the gateway) and takes an RTS/CTS
+    transfer the gateway starts to it."""
 
     def __init__(self, channel):
         self.bus = can.Bus(interface="socketcan", channel=channel,
-                           can_filters=[{"can_id": 0x00ECF980, "can_mask": 0x00FFFFFF, "extended": True},
-                                        {"can_id": 0x00EBF980, "can_mask": 0x00FFFFFF, "extended": True}])
+                           can_filters=[{"can_id": 0x80, "can_mask": 0xFF, "extended": True}])
 
-    def take_transfer(self, timeout=5.0):
-        """Wait for an RTS from 0x80; answer CTS for all packets and EndOfMsgAck; returns (pgn, payload)."""
+    def wait(self, match, after, timeout=60.0):
+        """The first frame from 0x80 stamped after `after` that `match(id, data)` accepts, as (t, answer):
+        a single frame's data, or the payload of an RTS/CTS transfer to 0xF9 (CTS and EndOfMsgAck sent)."""
         deadline = time.monotonic() + timeout
-        size = count = pgn = None
-        packets = {}
         while time.monotonic() < deadline:
             m = self.bus.recv(0.2)
             if m is None:
                 continue
             d = bytes(m.data)
+            if m.timestamp < after or not match(m.arbitration_id, d):
+                continue
             if m.arbitration_id & 0xFFFFFF == 0xECF980 and d[0] == 16:
-                size, count, pgn = d[1] | d[2] << 8, d[3], d[5] | d[6] << 8 | d[7] << 16
-                self.bus.send(can.Message(arbitration_id=0x1CEC80F9, is_extended_id=True,
-                                          data=bytes((17, count, 1, 0xFF, 0xFF)) + d[5:8]))
-            elif m.arbitration_id & 0xFFFFFF == 0xEBF980 and count is not None:
-                packets[d[0]] = d[1:8]
-                if len(packets) == count:
-                    self.bus.send(can.Message(arbitration_id=0x1CEC80F9, is_extended_id=True,
-                                              data=bytes((19, size & 0xFF, size >> 8, count, 0xFF))
-                                              + bytes((pgn & 0xFF, pgn >> 8 & 0xFF, pgn >> 16))))
-                    return pgn, b"".join(packets[i] for i in range(1, count + 1))[:size]
-        return None
+                return m.timestamp, self._transfer(d)
+            return m.timestamp, d
+        pytest.fail(f"no matching frame from 0x80 within {timeout} s")
+
+    def _transfer(self, rts):
+        size, count = rts[1] | rts[2] << 8, rts[3]
+        self.bus.send(can.Message(arbitration_id=0x1CEC80F9, is_extended_id=True,
+                                  data=bytes((17, count, 1, 0xFF, 0xFF)) + rts[5:8]))
+        packets = {}
+        deadline = time.monotonic() + 10
+        while len(packets) < count and time.monotonic() < deadline:
+            m = self.bus.recv(0.2)
+            if m is not None and m.arbitration_id & 0xFFFFFF == 0xEBF980:
+                packets[m.data[0]] = bytes(m.data[1:8])
+        assert len(packets) == count, f"{len(packets)} of {count} TP.DT packets"
+        self.bus.send(can.Message(arbitration_id=0x1CEC80F9, is_extended_id=True,
+                                  data=bytes((19, size & 0xFF, size >> 8, count, 0xFF)) + rts[5:8]))
+        return b"".join(packets[i] for i in range(1, count + 1))[:size]
 
     def close(self):
         self.bus.shutdown()
+
+
+def answer_to(pgn):
+    """Matches the gateway's answer carrying `pgn`: its single frame, a BAM of it, an RTS of it to 0xF9."""
+    pb = bytes((pgn & 0xFF, pgn >> 8 & 0xFF, pgn >> 16))
+    return lambda fid, d: fid == (0x18000000 | pgn << 8 | 0x80) or (
+        fid & 0xFFFFFF in (0xECFF80, 0xECF980) and d[0] in (16, 32) and d[5:8] == pb)
+
+
+def ack_of(pgn):
+    pb = bytes((pgn & 0xFF, pgn >> 8 & 0xFF, pgn >> 16))
+    return lambda fid, d: fid == 0x18E8FF80 and d[5:8] == pb
 
 
 def _frames(lines):
@@ -153,47 +173,56 @@ def test_dm2_requests_nacks_and_dm11_clearing_with_can_utils(tmp_dir, dbc_path, 
     (tmp_dir / "g1.toml").write_text("[faults]\ncycle_end_silence_s = 2.0\n")
     (tmp_dir / "g2.toml").write_text("[faults]\nallow_clear_from_bus = true\ncycle_end_silence_s = 600.0\n")
     dump = can_utils.candump(vcan_channel, tmp_dir / "candump.log")
-    tester = ServiceTool(vcan_channel)
-    got_rts: list = []
+    tool = ServiceTool(vcan_channel)
     marks: dict[str, float] = {}
     try:
         # -- gateway 1: clearing from the bus disabled ----------------------------------------------
         gw = _start_gateway(can_utils, vcan_channel, tmp_dir / "g1.mcap", history, tmp_dir / "g1.toml")
         played = can_utils.canplayer(["-I", str(part), f"{vcan_channel}=vcan0"], timeout=PART + 120)
         assert played.returncode == 0, played.stderr
-        time.sleep(3.5)                                   # > cycle_end_silence_s: the cycle is over
+        t_played = time.time()
+        # the cycle is over (ECU silent 2 s): its codes went to DM2 and DM1 was sent again, empty
+        tool.wait(lambda fid, d: fid == 0x18FECA80 and d[2:6] == b"\0\0\0\0", t_played + 1.5, timeout=90)
         marks["global"] = time.time()
         can_utils.cansend(vcan_channel, "18EAFFF9#CBFE00")
-        time.sleep(1.0)
+        tool.wait(answer_to(65227), marks["global"])
+        time.sleep(0.5)                                   # the rest of a BAM
         marks["dest"] = time.time()
-        th = threading.Thread(target=lambda: got_rts.append(tester.take_transfer()), daemon=True)
-        th.start()
         can_utils.cansend(vcan_channel, "18EA80F9#CBFE00")
-        th.join(8)
+        _, dest_payload = tool.wait(answer_to(65227), marks["dest"])
         marks["unsupported"] = time.time()
         can_utils.cansend(vcan_channel, "18EA80F9#E5FE00")     # engine hours, PGN 65253: not served
-        time.sleep(0.5)
+        tool.wait(ack_of(65253), marks["unsupported"])
         marks["dm11_refused"] = time.time()
         can_utils.cansend(vcan_channel, "18EA80F9#D3FE00")     # DM11 to 0x80
-        time.sleep(1.0)
+        tool.wait(ack_of(65235), marks["dm11_refused"])
         marks["g1_end"] = time.time()
         _stop(gw)
         # -- gateway 2: restarted on the same history, clearing enabled ------------------------------
         gw = _start_gateway(can_utils, vcan_channel, tmp_dir / "g2.mcap", history, tmp_dir / "g2.toml")
         marks["restart"] = time.time()
         can_utils.cansend(vcan_channel, "18EAFFF9#CBFE00")
-        time.sleep(1.0)
+        tool.wait(answer_to(65227), marks["restart"])
+        time.sleep(0.5)
         marks["play2"] = time.time()
         played = can_utils.canplayer(["-I", str(part), f"{vcan_channel}=vcan0"], timeout=PART + 120)
         assert played.returncode == 0, played.stderr
-        time.sleep(1.5)
+        marks["sync"] = time.time()                        # a NACK comes once the ECU's frames before it are in
+        can_utils.cansend(vcan_channel, "18EA80F9#E5FE00")
+        t_sync, _ = tool.wait(ack_of(65253), marks["sync"], timeout=90)
+        can_utils.cansend(vcan_channel, "18EA80F9#CAFE00")     # DM1 to 0x80: one frame, or RTS/CTS to the tool
+        _, active_payload = tool.wait(lambda fid, d: fid == 0x18FECA80 or (fid & 0xFFFFFF == 0xECF980 and d[0] == 16),
+                                      t_sync)
         marks["dm11"] = time.time()
         can_utils.cansend(vcan_channel, "18EA80F9#D3FE00")
-        time.sleep(2.5)                                   # the periodic DM1 (1 s) goes out after it
+        t_ack, ack = tool.wait(ack_of(65235), marks["dm11"])
+        tool.wait(lambda fid, d: fid == 0x18FECA80, t_ack)   # DM1 at once, then each second
+        tool.wait(lambda fid, d: fid == 0x18FECA80, t_ack + 0.5)
+        time.sleep(0.3)
         marks["end"] = time.time()
         _stop(gw)
     finally:
-        tester.close()
+        tool.close()
         lines = dump.stop()
     frames = _frames(lines)
     decoded = _decoded(dbc_path, lines)
@@ -206,10 +235,7 @@ def test_dm2_requests_nacks_and_dm11_clearing_with_can_utils(tmp_dir, dbc_path, 
     if len(dm2) == 1:                                     # one code: a DM2 frame, decoded through the DBC
         assert any(f"DTC1_SPN_Low: {ENTRY.spn & 0xFFFF}," in ln and f"DTC1_FMI: {ENTRY.fmi}," in ln
                    for ln in single), single
-    dest = _dtcs_after(frames, marks["dest"], 65227, marks["unsupported"])
-    if dest is None:                                      # several codes: RTS/CTS to the tester
-        assert got_rts and got_rts[0] is not None and got_rts[0][0] == 65227, got_rts
-        dest = parse_dm1(got_rts[0][1])[1]
+    dest = parse_dm1(dest_payload)[1]                    # one frame, or RTS/CTS to the tool when several
     assert [(d.spn, d.fmi, d.oc) for d in dest] == [(d.spn, d.fmi, d.oc) for d in dm2]
 
     assert (1, TESTER, 65253) in _acks(decoded, marks["unsupported"], marks["dm11_refused"])   # NACK
@@ -219,11 +245,12 @@ def test_dm2_requests_nacks_and_dm11_clearing_with_can_utils(tmp_dir, dbc_path, 
 
     again = _dtcs_after(frames, marks["restart"], 65227, marks["play2"])    # restart: the same codes, counts
     assert again is not None and [(d.spn, d.fmi, d.oc) for d in again] == [(d.spn, d.fmi, d.oc) for d in dm2]
-    active = _dms(frames, marks["play2"], 65226, marks["dm11"])[-1]      # the last DM1 before the DM11
+    active = parse_dm1(active_payload)[1]
     assert code in {(d.spn, d.fmi) for d in active}, active
     oc = {(d.spn, d.fmi): d.oc for d in dm2}
     assert next(d.oc for d in active if (d.spn, d.fmi) == code) == oc[code] + 1   # the count carried on
     assert (0, TESTER, 65235) in _acks(decoded, marks["dm11"], marks["end"])                   # ACK
+    assert ack[0] == 0 and ack[4] == TESTER
     t_ack = next(t for t, fid, d in frames if fid == 0x18E8FF80 and d[0] == 0 and d[5:8] == b"\xd3\xfe\x00")
     after = [(t, d) for t, fid, d in frames if fid == 0x18FECA80 and t >= t_ack]    # DM1 from the ACK on
     assert len(after) >= 2 and all(parse_dm1(d)[1] == [] for _, d in after), after[:3]
