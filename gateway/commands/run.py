@@ -8,12 +8,14 @@ from pathlib import Path
 
 from gateway.bus import add_bus_arguments, bus_kwargs, open_bus
 from gateway.commands.common import add_common_arguments, default_log_path, load_inputs, open_log
+from gateway.liveview.options import add_foxglove_arguments, open_live_view
 from gateway.pipeline import Pipeline
 from gateway.runtime.live import StopFlag, run_live, tune_socketcan
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
 from gateway.maintenance.history import DEFAULT_HISTORY, FaultHistory
 from gateway.maintenance.report import cycle_lines
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
+from gateway.trend.unit_reference import load_history, remember_cycle
 
 
 class RunCommand:
@@ -27,6 +29,7 @@ examples:
   apugw run -i socketcan -c vcan0
   apugw run -i pcan -c PCAN_USBBUS1 -b 500000 --log logs/bench.mcap
   apugw run -i socketcan -c can0 --listen-only
+  apugw run -i socketcan -c vcan0 --foxglove 8765      # and open ws://127.0.0.1:8765 in Foxglove
 """
 
     def add_arguments(self, parser):
@@ -43,6 +46,7 @@ examples:
         parser.add_argument("--history", help="fault history of --unit (default logs/faults.sqlite; see "
                                               "`apugw faults history`)")
         parser.add_argument("-q", "--quiet", action="store_true", help="no timeline on stdout")
+        add_foxglove_arguments(parser)
 
     def run(self, args) -> int:
         db, dbc_path, cfg = load_inputs(args)
@@ -50,14 +54,22 @@ examples:
             check_unit(args.unit)
         kw = bus_kwargs(args)
         log_path = None if args.no_log else (args.log or default_log_path("run"))
-        # the history and the log first: an unusable path is found before anything touches the bus
-        history = FaultHistory(args.history or DEFAULT_HISTORY, args.unit) if args.unit else None
+        view = open_live_view(args, db)  # an occupied port is found before the log and the bus are opened
+        # the fault history and the log first: an unusable path is found before anything touches the bus
+        try:
+            history = FaultHistory(args.history or DEFAULT_HISTORY, args.unit) if args.unit else None
+        except BaseException:
+            if view is not None:
+                view.stop()
+            raise
         try:
             log = open_log(log_path, dbc_path, cfg, {"mode": "live", "bus": repr(kw), "unit": args.unit or "",
                                                      "listen_only": str(args.listen_only)})
         except BaseException:
             if history is not None:
                 history.close()
+            if view is not None:
+                view.stop()
             raise
         try:
             bus = open_bus(**kw)
@@ -67,12 +79,17 @@ examples:
                 Path(log.path).unlink(missing_ok=True)
             if history is not None:
                 history.close()
+            if view is not None:
+                view.stop()
             raise
         timeline = TimelineSink()
-        sink = TeeSink(log if log is not None else NullSink(), timeline)
-        pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus", history=history,
-                            unit=args.unit)
+        sink = TeeSink(log if log is not None else NullSink(), timeline, view and view.sink)
+        store_path = args.store or DEFAULT_STORE
+        pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus",
+                            unit_history=load_history(store_path, args.unit), history=history, unit=args.unit)
         pipeline.log = log
+        if view is not None:
+            pipeline.stats_sources["foxglove"] = view.stats
         info = tune_socketcan(bus)
         first = [bus]
 
@@ -100,6 +117,8 @@ examples:
         print(f"apugw run: {kw or 'python-can config'}; log {log_path or 'off'}"
               f"{'; listen-only' if args.listen_only else ''}{'; rcvbuf %s' % info['rcvbuf'] if 'rcvbuf' in info else ''}",
               file=sys.stderr)
+        if view is not None:
+            print(f"apugw run: {view.startup_line()}", file=sys.stderr, flush=True)
         try:
             res = run_live(factory, pipeline, stop, clock=time.time, on_idle=idle, duration_s=args.duration)
         finally:
@@ -107,15 +126,18 @@ examples:
                 log.close()
             if history is not None:
                 history.close()
+            if view is not None:
+                view.stop()
         idle()
         if not args.quiet:
             for line in cycle_lines(pipeline.maintenance.summaries):
                 print(line, flush=True)
         if args.unit:
             source = log_source_key(log_path) if log is not None else f"live:{kw}:{time.time_ns()}"
-            with TrendStore(args.store or DEFAULT_STORE) as store:
+            with TrendStore(store_path) as store:
                 n = store.add(args.unit, pipeline.trend.records, source)
             print(f"apugw run: {n} trend record(s) of unit {args.unit} stored", file=sys.stderr)
+            print(f"apugw run: {remember_cycle(store_path, args.unit, source, pipeline.diagnoser)}", file=sys.stderr)
         st = pipeline.stats
         print(f"apugw run: {st.frames_rx} frames received, {st.frames_tx} sent, {st.error_total()} frame errors, "
               f"{st.clashes} id clashes, {res.reconnects} reconnects; health {pipeline.health_state}", file=sys.stderr)
