@@ -12,6 +12,8 @@ from gateway.liveview.options import add_foxglove_arguments, open_live_view, pac
 from gateway.pipeline import Pipeline
 from gateway.runtime.replay import replay_file
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+from gateway.maintenance.history import DEFAULT_HISTORY, FaultHistory
+from gateway.maintenance.report import cycle_lines
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
 from gateway.trend.unit_reference import load_history, remember_cycle
 
@@ -60,6 +62,8 @@ examples:
                                            "healthy history in the trend store, and the replay's trend records "
                                            "(and, if healthy, its reference record) go into it")
         parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
+        parser.add_argument("--history", help="fault history of --unit (default logs/faults.sqlite; see "
+                                              "`apugw faults history`)")
         add_foxglove_arguments(parser, pacing=True)
 
     def run(self, args) -> int:
@@ -73,8 +77,16 @@ examples:
             raise UsageError(f"--log {args.log}: would overwrite the file being replayed")
         view = open_live_view(args, db)   # an occupied port is found before the log file is made
         try:
+            history = FaultHistory(args.history or DEFAULT_HISTORY, args.unit) if args.unit else None
+        except BaseException:
+            if view is not None:
+                view.stop()
+            raise
+        try:
             log = open_log(args.log, dbc_path, cfg, {"mode": "replay", "source": str(src), "unit": args.unit or ""})
         except BaseException:
+            if history is not None:
+                history.close()
             if view is not None:
                 view.stop()
             raise
@@ -82,7 +94,7 @@ examples:
         store_path = args.store or DEFAULT_STORE
         pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline,
                                              view and view.sink), ts_source="recorded",
-                            unit_history=load_history(store_path, args.unit))
+                            unit_history=load_history(store_path, args.unit), history=history, unit=args.unit)
         pipeline.log = log
         if view is not None:
             pipeline.stats_sources["foxglove"] = view.stats
@@ -101,6 +113,8 @@ examples:
         finally:
             if log is not None:
                 log.close()
+            if history is not None:
+                history.close()
             if view is not None:
                 view.stop()
         for p in res.problems:
@@ -110,8 +124,12 @@ examples:
             import json
             for h in timeline.health:
                 print(json.dumps(dict(h, t_rel=h["t"] - t0)))
+            for s in pipeline.maintenance.summaries:
+                print(json.dumps(dict(s, kind="cycle_summary")))
         else:
             for line in timeline.lines(t0, _forecast_lines(pipeline.trend.events())):
+                print(line)
+            for line in cycle_lines(pipeline.maintenance.summaries, t0):
                 print(line)
         if args.unit and res.frames:
             source = log_source_key(src) if src.suffix == ".mcap" else "file-sha256:" + _sha256(src)

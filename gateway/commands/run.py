@@ -12,6 +12,8 @@ from gateway.liveview.options import add_foxglove_arguments, open_live_view
 from gateway.pipeline import Pipeline
 from gateway.runtime.live import StopFlag, run_live, tune_socketcan
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+from gateway.maintenance.history import DEFAULT_HISTORY, FaultHistory
+from gateway.maintenance.report import cycle_lines
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
 from gateway.trend.unit_reference import load_history, remember_cycle
 
@@ -37,9 +39,12 @@ examples:
         parser.add_argument("--no-log", action="store_true", help="do not record")
         parser.add_argument("--listen-only", action="store_true", help="transmit nothing (diagnose and log only)")
         parser.add_argument("--duration", type=float, help="stop after this many seconds")
-        parser.add_argument("--unit", help="APU serial number: recorded in the log, and the run's trend records go "
-                                           "into the trend store (see `apugw trend`)")
+        parser.add_argument("--unit", help="APU serial number: recorded in the log, the run's trend records go "
+                                           "into the trend store (see `apugw trend`), its faults into the fault "
+                                           "history (see `apugw faults history`)")
         parser.add_argument("--store", help="trend store (default logs/trend.sqlite)")
+        parser.add_argument("--history", help="fault history of --unit (default logs/faults.sqlite; see "
+                                              "`apugw faults history`)")
         parser.add_argument("-q", "--quiet", action="store_true", help="no timeline on stdout")
         add_foxglove_arguments(parser)
 
@@ -50,11 +55,19 @@ examples:
         kw = bus_kwargs(args)
         log_path = None if args.no_log else (args.log or default_log_path("run"))
         view = open_live_view(args, db)  # an occupied port is found before the log and the bus are opened
-        # the log first: an unwritable path is found before anything touches the bus
+        # the fault history and the log first: an unusable path is found before anything touches the bus
+        try:
+            history = FaultHistory(args.history or DEFAULT_HISTORY, args.unit) if args.unit else None
+        except BaseException:
+            if view is not None:
+                view.stop()
+            raise
         try:
             log = open_log(log_path, dbc_path, cfg, {"mode": "live", "bus": repr(kw), "unit": args.unit or "",
                                                      "listen_only": str(args.listen_only)})
         except BaseException:
+            if history is not None:
+                history.close()
             if view is not None:
                 view.stop()
             raise
@@ -65,6 +78,8 @@ examples:
             if log is not None:  # nothing was recorded: leave no empty log behind
                 log.close()
                 Path(log.path).unlink(missing_ok=True)
+            if history is not None:
+                history.close()
             if view is not None:
                 view.stop()
             raise
@@ -72,7 +87,7 @@ examples:
         sink = TeeSink(log if log is not None else NullSink(), timeline, view and view.sink)
         store_path = args.store or DEFAULT_STORE
         pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus",
-                            unit_history=load_history(store_path, args.unit))
+                            unit_history=load_history(store_path, args.unit), history=history, unit=args.unit)
         pipeline.log = log
         if view is not None:
             pipeline.stats_sources["foxglove"] = view.stats
@@ -109,9 +124,14 @@ examples:
         finally:
             if log is not None:
                 log.close()
+            if history is not None:
+                history.close()
             if view is not None:
                 view.stop()
         idle()
+        if not args.quiet:
+            for line in cycle_lines(pipeline.maintenance.summaries):
+                print(line, flush=True)
         if args.unit:
             source = log_source_key(log_path) if log is not None else f"live:{kw}:{time.time_ns()}"
             with TrendStore(store_path) as store:
