@@ -265,7 +265,7 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False, his
                      "sse_ekf": v["ekf"] ** 2 * v["n"] if v["n"] else 0.0, "n": v["n"]} for k, v in table.items()},
         "frames": {"sent": frames, "received": pipe.stats.frames_rx, "decoded": pipe.stats.decoded,
                    "errors": pipe.stats.error_total()},
-        "raised": sorted(pipe.diagnoser.alarms.occurrences),
+        "raised": sorted(pipe.diagnoser.alarms.raised_in_run),
         "reference_record": (lambda r: r.as_dict() if r is not None else None)(pipe.diagnoser.reference.cycle_record()),
     }
     if traces:

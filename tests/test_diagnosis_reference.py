@@ -163,3 +163,18 @@ def test_onsets_fall_in_their_phase(phase):
             assert 40.0 <= onset <= prof.cooldown_at_s and onset < prof.cooldown_at_s
         else:
             assert prof.cooldown_at_s < onset <= prof.shutdown_at_s - 5.0 and ramp <= 2.0
+
+
+def test_counts_carried_over_from_a_fault_memory_do_not_keep_a_healthy_cycle_out(tmp_path):
+    """A fault memory (issue 17) loads the unit's occurrence counts into the latch at start; the history
+    asks what was raised in this run, not what was ever counted."""
+    cfg = load_config()
+    pipe = Pipeline(DB, cfg, CollectingSink(keep_frames=False, topics=set()), ts_source="recorded",
+                    listen_only=True, trend=False)
+    pipe.diagnoser.alarms.occurrences.update({"egt_overtemp": 3})
+    for kind, item in ScenarioRun(Scenario(duration_s=70, seed=9)):
+        if kind == "frame":
+            pipe.on_frame(item)
+    pipe.finish()
+    assert pipe.diagnoser.alarms.raised_in_run == set()
+    assert "added" in remember_cycle(tmp_path / "t.sqlite", "SN9", "c1", pipe.diagnoser)

@@ -65,7 +65,7 @@ def collect(path, config: dict, problems: list | None = None) -> list[LogSamples
     for msg in read_frames(path, problems):
         pipe.on_frame(msg)
     pipe.finish()
-    raised = tuple(sorted(d.alarms.occurrences))
+    raised = tuple(sorted(d.alarms.raised_in_run))
     out = []
     for i, run in enumerate(r for r in runs if r):
         cols = list(zip(*run))

@@ -51,7 +51,8 @@ class AlarmLatch:
         self.advisory_probability = float(advisory_probability)
         self.catalogue = catalogue or FaultCatalogue.default()
         self.latched: dict[str, float] = {}          # fault -> time raised
-        self.occurrences: dict[str, int] = {}
+        self.occurrences: dict[str, int] = {}     # occurrence counts (a fault memory may carry them over)
+        self.raised_in_run: set[str] = set()       # the faults raised since this latch began (this run)
         self._candidate: str | None = None
         self._candidate_since = 0.0
         self._healthy_since: float | None = None
@@ -74,6 +75,7 @@ class AlarmLatch:
                 self.latched[decision] = t
                 oc = min(self.occurrences.get(decision, 0) + 1, 126)
                 self.occurrences[decision] = oc
+                self.raised_in_run.add(decision)
                 e = self.catalogue[decision]
                 events.append(FaultEvent(t, "raised", decision, e.spn, e.fmi, oc))
         else:

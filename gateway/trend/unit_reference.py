@@ -79,7 +79,7 @@ def load_history(path: str | Path, unit: str | None) -> UnitHistory | None:
 
 def remember_cycle(path: str | Path, unit: str, source: str, diagnoser) -> str:
     """After a run: its CycleReference into the unit's history if no fault was raised in it. A line to print."""
-    raised = sorted(diagnoser.alarms.occurrences)
+    raised = sorted(diagnoser.alarms.raised_in_run)
     if raised:
         return f"cycle not added to unit {unit}'s healthy history: {', '.join(raised)} raised in it"
     record = diagnoser.reference.cycle_record()
