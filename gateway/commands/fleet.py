@@ -15,7 +15,8 @@ from gateway.trend.store import DEFAULT_STORE
 class _Progress:
     """A progress bar (tqdm) on a terminal; otherwise a plain line every `every` logs and at the end."""
 
-    def __init__(self, total: int, every: int | None, stream=sys.stderr):
+    def __init__(self, total: int, every: int | None, stream=None):
+        stream = sys.stderr if stream is None else stream      # at call time: sys.stderr may have been replaced
         self.total, self.done, self.failed, self.stream = total, 0, 0, stream
         self.every = every or max(1, total // 10)
         self.t0 = time.perf_counter()
