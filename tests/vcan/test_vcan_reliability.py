@@ -31,8 +31,12 @@ REPO = Path(__file__).resolve().parent.parent.parent
 def test_interface_down_and_up_is_a_logged_gap_and_the_gateway_carries_on(tmp_dir, vcan_channel, can_utils):
     log = tmp_dir / "vcan.mcap"
     before = can_utils.receivers(vcan_channel) or 0
+    # the hand-made steady traffic is a made-up unit, not a healthy one of the shipped type: diagnosed within
+    # the run only (as tests/test_reliability_helpers.py does; this test is about the interface going away)
+    within_run = tmp_dir / "within_run.toml"
+    within_run.write_text("[reference]\ncalibrated = false\n")
     gw = subprocess.Popen([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", vcan_channel,
-                           "--log", str(log), "-q", "--duration", "120"], cwd=REPO,
+                           "--log", str(log), "-q", "--duration", "120", "--config", str(within_run)], cwd=REPO,
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 90                  # imports in the guest are slow
