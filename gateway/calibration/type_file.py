@@ -73,7 +73,7 @@ def fit_model(paths: list, cfg: dict, min_steady_s: float = 30.0) -> tuple[dict,
     base = ModelParams.from_config(cfg["model"])
     params = mc.calibrate(flat, base)
     sigma = mc.noise_sigmas(flat)
-    values, notes = mc._clip_to_ranges({k: getattr(params, k) for k in mc.MODEL_KEYS}, cfg["model"])
+    values, notes = mc.clip_to_ranges({k: getattr(params, k) for k in mc.MODEL_KEYS}, cfg["model"])
     warnings = [f"model: {n}" for n in mc.at_bounds(params) + notes]
     quality = [f"model: rated speed n_ref {params.n_ref:.0f} rpm; noise sigma per channel "
                + ", ".join(f"{s:.4g}" for s in sigma)]

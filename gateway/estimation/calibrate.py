@@ -320,7 +320,7 @@ def calibrate_logs(paths, config: dict | None = None, min_steady_s: float = 20.0
     return calibrate(runs, base), noise_sigmas(runs), runs
 
 
-def _clip_to_ranges(values: dict, model_cfg: dict) -> tuple[dict, list[str]]:
+def clip_to_ranges(values: dict, model_cfg: dict) -> tuple[dict, list[str]]:
     out, notes = {}, []
     for k, v in values.items():
         rng = model_cfg.get(f"{k}_range")
@@ -339,7 +339,7 @@ def _clip_to_ranges(values: dict, model_cfg: dict) -> tuple[dict, list[str]]:
 
 def model_toml(params: ModelParams, sigma: np.ndarray, sources, model_cfg: dict) -> str:
     """The [model] table (a config file for --config / load_config), with where it came from."""
-    values, notes = _clip_to_ranges({k: getattr(params, k) for k in MODEL_KEYS}, model_cfg)
+    values, notes = clip_to_ranges({k: getattr(params, k) for k in MODEL_KEYS}, model_cfg)
     lines = ["# apu-gateway model calibrated by `python -m gateway.estimation.calibrate` from healthy logs:"]
     lines += [f"#   {s}" for s in sources]
     lines.append("# Measured noise sigma per channel (rotor_speed rpm, egt K, oil_pressure kPa, fuel_flow kg/h,")
