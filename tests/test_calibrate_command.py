@@ -71,3 +71,13 @@ def test_a_log_far_outside_the_others_is_refused_and_a_close_one_is_not():
     tiny = rng.normal(scale=0.001, size=(8, 7))
     tiny[2, 5] = 0.05                              # many spreads out, but far below one scale: healthy
     assert unit_offset_outliers(tiny) == []
+
+
+def test_python_m_gateway_estimation_calibrate_is_an_alias(logs):
+    """The older entry point runs `apugw calibrate` (the whole type file), refusals included."""
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "gateway.estimation.calibrate", *logs[:2]], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2
+    assert "apugw calibrate" in r.stderr and "at least 3" in r.stderr

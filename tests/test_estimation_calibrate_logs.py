@@ -1,4 +1,4 @@
-"""`python -m gateway.estimation.calibrate` on recorded healthy logs from the bench ECU (a black box):
+"""The model-only fit (gateway.estimation.calibrate.model_only_main) on recorded healthy logs from the bench ECU (a black box):
 candump .log files written by python-can, read back through the gateway's own decode/assembly path."""
 
 import can
@@ -8,7 +8,8 @@ import pytest
 from gateway.config import load_config
 from gateway.diagnosis import Diagnoser
 from gateway.errors import UsageError
-from gateway.estimation.calibrate import calibrate_logs, main, vectors_from_log
+from gateway.estimation.calibrate import calibrate_logs, vectors_from_log
+from gateway.estimation.calibrate import model_only_main as main
 from gateway.estimation.model import ApuModel, ModelParams
 from sim.scenario import random_scenario, run_scenario
 

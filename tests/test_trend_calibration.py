@@ -14,7 +14,7 @@ import pytest
 
 from gateway.cli import main as apugw
 from gateway.config import load_config
-from gateway.estimation.calibrate import main as calibrate_main
+from gateway.estimation.calibrate import model_only_main as calibrate_main
 from gateway.trend import correction as corr
 from gateway.trend.calibration import fit_correction, fit_fuel_schedule, healthy_runs, replay_trend
 from sim.degrade import Degradation, healthy_plan

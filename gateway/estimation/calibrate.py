@@ -355,8 +355,9 @@ def model_toml(params: ModelParams, sigma: np.ndarray, sources, model_cfg: dict)
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> int:
-    """python -m gateway.estimation.calibrate LOG... [-o model.toml] [--config FILE]"""
+def model_only_main(argv: list[str] | None = None) -> int:
+    """The model-and-trend fit alone (no reference, no held-out check): LOG... [-o model.toml] [--config FILE].
+    `python -m gateway.estimation.calibrate` is `apugw calibrate` (the whole type file)."""
     import argparse
     import sys
 
@@ -364,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     from gateway.errors import UsageError
 
     ap = argparse.ArgumentParser(
-        prog="python -m gateway.estimation.calibrate",
+        prog="gateway.estimation.calibrate.model_only_main",
         description="Fit the gateway's APU model ([model] coefficients, start curve, time constants) from "
                     "recorded HEALTHY cycles (.mcap .log .asc .blf .trc .csv), decoded through the gateway's "
                     "own pipeline. Writes a TOML file to pass as --config (or prints it).")
@@ -400,4 +401,8 @@ def _parse_model(text: str) -> dict:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # an alias of `apugw calibrate`: the type file the diagnosis needs (model, noise, reference, spreads, trend)
+    import sys
+
+    from gateway.cli import main as apugw_main
+    raise SystemExit(apugw_main(["calibrate", *sys.argv[1:]]))
