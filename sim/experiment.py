@@ -54,6 +54,7 @@ class CycleSpec:
     unit: int = -1              # -1: a new unit of its own (no history)
     phase: str | None = None    # the onset phase of its fault
     role: str = "test"          # or "history": a healthy cycle of the unit before its test cycles
+    magnitude: float | None = None   # the fault's magnitude (None: drawn in its incipient range)
 
 
 def unit_seed(p: Protocol, unit: int) -> int:
@@ -179,6 +180,8 @@ def cycle_scenario(spec: CycleSpec, p: Protocol):
         rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 0x0A5E7]))
         onset, ramp = onset_in_phase(spec.phase, rng, sc.profile, p.duration_s, RAMP_RANGES[key])
         sc = resolve(replace(sc, onset_s=onset, ramp_s=ramp))
+    if spec.fault and spec.magnitude is not None:      # the drawn sign (fuel_flow_anomaly), the given size
+        sc = resolve(replace(sc, magnitude=math.copysign(spec.magnitude, sc.magnitude or 1.0)))
     return sc
 
 

@@ -221,6 +221,19 @@ examples:
         parser.add_argument("--out", default="out/evaluate", help="report folder (default out/evaluate)")
         parser.add_argument("--json", help="also write results.json here")
         parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+        parser.add_argument("--detectability", action="store_true",
+                            help="instead of the experiment: the smallest magnitude of each fault type detected in "
+                                 ">= 95 %% of cycles, per onset phase, for a new unit and a unit with history "
+                                 "(sim/detectability.py; writes detectability.md and .json to --out)")
+        parser.add_argument("--detect-levels", default="0.5,1,2", metavar="K,K,...",
+                            help="magnitudes as multiples of the low end of each fault's incipient range "
+                                 "(default 0.5,1,2)")
+        parser.add_argument("--detect-cycles", type=int, default=20, metavar="N",
+                            help="cycles per fault, phase and level (one unit each; default 20)")
+        parser.add_argument("--detect-faults", default=",".join(FAULTS), metavar="F,F",
+                            help="the fault types of the table (default all)")
+        parser.add_argument("--detect-history", default="0,10", metavar="H,H",
+                            help="healthy history cycles of the units (default 0,10: a new unit and a known one)")
 
     def run(self, args) -> int:
         from sim.experiment import Protocol, draw_cycles, draw_history
@@ -247,6 +260,8 @@ examples:
                          units=args.units, history=args.history, apu_type=args.apu_type, phases=phases)
         if args.calibrate:
             cfg = calibrate_first(proto, args.calibrate, Path(args.out) / "calibration", args.jobs)
+        if args.detectability:
+            return run_detectability(args, cfg, proto)
         try:
             specs = draw_cycles(proto)
         except ValueError as exc:
@@ -304,6 +319,57 @@ examples:
         print(f"apugw evaluate: wrote {out / 'report.md'}, {out / 'results.json'}"
               + (f", {len(figures)} figures" if figures else ""), file=sys.stderr)
         return 0
+
+
+def _numbers(text: str, name: str, cast=float) -> tuple:
+    try:
+        vals = tuple(cast(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise UsageError(f"{name} {text}: give numbers separated by commas") from None
+    if not vals or min(vals) < 0:
+        raise UsageError(f"{name} {text}: give numbers >= 0")
+    return vals
+
+
+def run_detectability(args, cfg, proto) -> int:
+    """--detectability: sim.detectability's table on this protocol's type and configuration."""
+    from gateway.diagnosis.reference import UnitHistory
+    from sim.detectability import DetectProtocol, history_jobs, render, table, cycle_jobs
+    if args.detect_cycles < 1:
+        raise UsageError("--detect-cycles must be at least 1")
+    faults = tuple(x.strip() for x in args.detect_faults.split(",") if x.strip())
+    if not faults or any(f not in FAULTS for f in faults):
+        raise UsageError(f"--detect-faults {args.detect_faults}: use some of {', '.join(FAULTS)}")
+    dp = DetectProtocol(proto, _numbers(args.detect_levels, "--detect-levels"), args.detect_cycles,
+                        _numbers(args.detect_history, "--detect-history", int), faults, proto.phases, rate=0.95)
+    wall0 = time.perf_counter()
+    hist_results: list[dict] = []
+    _run_jobs([(h, False, None) for h in history_jobs(dp)], cfg, dp.units_protocol(), args, hist_results.append,
+              "history")
+    units = unit_histories(hist_results, dp.cycles)
+    jobs, keys = [], {}
+    for key, spec, h in cycle_jobs(dp):
+        past = units[spec.unit].cycles[:h] if h else []
+        spec.index = len(jobs)
+        keys[spec.index] = key
+        jobs.append((spec, False, UnitHistory(f"unit{spec.unit}", list(past)) if past else None))
+    outcomes: dict = {}
+    _run_jobs(jobs, cfg, dp.units_protocol(), args,
+              lambda r: outcomes.setdefault(keys[r["spec"]["index"]], []).append(r["outcomes"]["method"]),
+              "cycles")
+    sys.stderr.write("\n")
+    rows = table(dp, outcomes)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"levels": list(dp.levels), "cycles": dp.cycles, "histories": list(dp.histories), "rate": dp.rate,
+            "beta": proto.beta, "duration_s": proto.duration_s, "apu_type": proto.apu_type, "seed": proto.seed,
+            "history_cycles_kept": {u: len(h.cycles) for u, h in units.items()},
+            "wall_s": time.perf_counter() - wall0}
+    (out / "detectability.json").write_text(json.dumps(_clean({"protocol": meta, "rows": rows}), indent=2) + "\n")
+    md = "\n".join(["# Detectability", "", *render(rows, dp.rate), ""])
+    (out / "detectability.md").write_text(md)
+    print(md)
+    return 0
 
 
 def _progress(done: int, total: int, wall0: float, label: str = "cycles") -> None:
