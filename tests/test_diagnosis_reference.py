@@ -10,8 +10,8 @@ from scipy.stats import multivariate_normal
 
 from gateway.config import load_config
 from gateway.contract import HYPOTHESES, load_database
-from gateway.diagnosis.reference import (AbsoluteLikelihood, CycleReference, TypeReference, UnitHistory,
-                                         fault_directions, fuse)
+from gateway.diagnosis.reference import (AbsoluteLikelihood, CycleReference, StartCoordinate, TypeReference,
+                                         UnitHistory, fault_directions, fuse)
 from gateway.pipeline import CollectingSink, Pipeline
 from gateway.trend.unit_reference import UnitReferenceStore, load_history, remember_cycle
 from sim.degrade import unit_type_file
@@ -133,6 +133,38 @@ def test_absolute_likelihood_equals_the_dense_mixture():
         assert fast - fast[0] == pytest.approx(dense - dense[0], abs=1e-8)
 
 
+def test_hung_start_in_the_start_is_the_half_mixture_of_healthy_and_unknown():
+    cc = load_config()["classifier"]
+    lik = AbsoluteLikelihood(HYPOTHESES, cc)
+    lam = np.full(7, 4.0)
+    lam[4] = 0.0
+    ih, iu = HYPOTHESES.index("hung_start"), HYPOTHESES.index("unknown")
+    for dev in (np.zeros(7), np.full(7, 3.0)):
+        steady, start = lik.loglik(dev, lam), lik.loglik(dev, lam, starting=True)
+        assert steady[ih] == pytest.approx(steady[0])        # its direction is not in the test
+        assert start[ih] == pytest.approx(np.logaddexp(start[0], start[iu]) - np.log(2.0))
+        assert np.delete(start, ih).tolist() == np.delete(steady, ih).tolist()
+    big = lik.loglik(np.full(7, 3.0), lam, starting=True)
+    assert big[ih] > big[0]                                  # far off the start curve: more hung than healthy
+
+
+def test_start_coordinate_is_the_start_s_highest_speed_or_its_time():
+    c = StartCoordinate("speed", 50000.0)
+    got = [c.step(True, t, n) for t, n in ((0.0, -50.0), (1.0, 10000.0), (2.0, 9000.0), (3.0, 25000.0))]
+    assert got == [0.0, 0.2, 0.2, 0.5]                       # never backwards, never below 0
+    assert c.step(False, -1.0, 48000.0) == -1.0 and c.step(True, 0.0, 1000.0) == 0.02
+    assert StartCoordinate("time", 50000.0).step(True, 7.5, 30000.0) == 7.5
+
+
+def test_a_start_later_than_healthy_starts_at_its_speed_is_late():
+    ref = TypeReference(np.zeros((6, 7)), np.ones(7), np.ones(7), np.ones(7), 0.1, np.zeros((3, 7)),
+                        np.ones((3, 7)), 4.0, True, np.eye(3), "speed", np.array([2.0, 5.0, 9.0]),
+                        np.array([0.5, 1.0, 1.0]), 3.0)
+    assert not ref.late(0.15, 7.9) and ref.late(0.15, 8.1)    # bin 1: 5 s + 3 x 1 s
+    assert not ref.late(0.35, 100.0) and not ref.late(-1.0, 100.0)   # no schedule past the last bin
+    assert not _reference().late(0.15, 100.0)                 # the time axis has no schedule
+
+
 def test_fuse_floors_each_fault_at_the_prior_and_normalises():
     p = fuse([0.999, 1e-9, 1e-3] + [0.0] * 5, np.array([0.0, 5.0, 0.0, 0, 0, 0, 0, 0]), 0.01)
     assert sum(p) == pytest.approx(1.0)
@@ -178,3 +210,27 @@ def test_counts_carried_over_from_a_fault_memory_do_not_keep_a_healthy_cycle_out
     pipe.finish()
     assert pipe.diagnoser.alarms.raised_in_run == set()
     assert "added" in remember_cycle(tmp_path / "t.sqlite", "SN9", "c1", pipe.diagnoser)
+
+
+def test_a_known_unit_s_start_offset_is_its_starts_shrunk_mean_and_survives_the_store():
+    ref = TypeReference(np.zeros((6, 7)), np.full(7, 1.0), np.ones(7), np.full(7, 0.5), 0.1, np.zeros((3, 7)),
+                        np.ones((3, 7)), 4.0, True, np.eye(3), "speed")
+    nan = float("nan")
+    rows = ((0.2,) * 7, (0.4,) * 7, (nan,) * 7)
+    rec = CycleReference((0.0,) * 7, (1.0, 0, 0, 0, 0, 0), 600, 0.1, rows)
+    back = CycleReference.from_dict(__import__("json").loads(__import__("json").dumps(rec.as_dict())))
+    assert back.start_bin == 0.1 and np.isnan(back.start_theta[2][0]) and back.start_theta[1][0] == 0.4
+    off = UnitHistory("U", [back, back]).start_offset(ref)
+    gain = 2 / (2 + 0.25)                                       # n / (n + (s_c / s_u)^2)
+    assert off[0] == pytest.approx([0.2 * gain] * 7) and off[1] == pytest.approx([0.4 * gain] * 7)
+    assert off[2].tolist() == [0.0] * 7                         # no start of the unit reached that bin
+    other_bins = CycleReference((0.0,) * 7, (1.0, 0, 0, 0, 0, 0), 600, 2.0, rows)
+    assert UnitHistory("U", [other_bins]).start_offset(ref).tolist() == np.zeros((3, 7)).tolist()
+
+
+def test_start_spread_is_widened_where_the_start_curve_is_steep():
+    from gateway.calibration.reference_fit import _bin_shift
+    mean = np.zeros((4, 7))
+    mean[:, 0] = [0.0, 0.0, 4.0, 4.0]
+    shift = _bin_shift(mean)
+    assert shift[:, 0].tolist() == [0.0, 2.0, 2.0, 0.0] and not shift[:, 1:].any()

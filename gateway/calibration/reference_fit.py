@@ -18,9 +18,9 @@ d_i of log i is its unit's offset, and::
 The inflation of a spread estimated from n samples: sqrt((n - 1) / chi2_q(n - 1)), the spread then
 under-estimated with probability q at most: q = 0.05 for the spreads between logs (units: a handful of
 logs, and a unit at the edge of the type is one false alarm per cycle), 0.2 for those within logs. Start reference: per bin of the
-time since the start began, the mean over logs of each log's bin mean (bins that at least 3 logs and
+start coordinate (reference.StartCoordinate: the start's speed or its time), the mean over logs of each log's bin mean (bins that at least 3 logs and
 three quarters of them reach), and the spread the RMS of each sample's smoothed deviation from that
-mean, inflated likewise.
+mean, inflated likewise, and widened by how much the mean moves over one bin there (_bin_shift).
 
 Within-run signature's healthy spread ([classifier] healthy_sigma): per component, the RMS of the
 signature over settled steady samples (accel_deficit: over the start), max'd with its 99.9 % quantile /
@@ -153,11 +153,15 @@ def fit_steady(logs: list[LogSamples], ema_s: float, quantile: float = 0.2, quan
             "sources": [s.source for s in logs]}
 
 
-def fit_start(logs: list[LogSamples], bin_s: float, ema_s: float, quantile: float = 0.05) -> dict:
+def fit_start(logs: list[LogSamples], bin_width: float, ema_s: float, quantile: float = 0.05,
+              axis: str = "time") -> dict:
+    """The start reference on bins of bin_width of the logs' start coordinate (their samples' start_c,
+    made by the Diagnoser on the configuration's start_axis)."""
+    bin_s = bin_width
     per_log = []
     for s in logs:
         m = s.starting
-        b = np.floor(s.tau_start[m] / bin_s).astype(int)
+        b = np.floor(s.start_c[m] / bin_s).astype(int)
         th = s.theta[m]
         per_log.append({int(k): th[b == k].mean(axis=0) for k in np.unique(b)})
     n = len(logs)
@@ -168,19 +172,19 @@ def fit_start(logs: list[LogSamples], bin_s: float, ema_s: float, quantile: floa
         bins.append(np.mean([p[k] for p in per_log if k in p], axis=0))
         k += 1
     if not bins:
-        return {"start_mean": np.zeros((0, N_SIG)), "start_sigma": np.zeros((0, N_SIG))}
+        return {"start_mean": np.zeros((0, N_SIG)), "start_sigma": np.zeros((0, N_SIG)), "axis": axis}
     mean = np.array(bins)
     # each sample's smoothed deviation from the interpolated mean, per bin
     from gateway.diagnosis.reference import TypeReference
     probe = TypeReference(np.zeros((N_PHI, N_SIG)), np.ones(N_SIG), np.ones(N_SIG), np.ones(N_SIG), bin_s,
-                          mean, np.ones_like(mean), ema_s, True, np.zeros((3, 3)))
+                          mean, np.ones_like(mean), ema_s, True, np.zeros((3, 3)), axis)
     dev_by_bin: dict[int, list] = {}
     for s in logs:
         m = s.starting.copy()
         idx = np.flatnonzero(m)
         expected = []
         for i in idx:
-            got = probe.start(float(s.tau_start[i]))
+            got = probe.start(float(s.start_c[i]))
             if got is None:
                 m[i] = False
             else:
@@ -190,13 +194,47 @@ def fit_start(logs: list[LogSamples], bin_s: float, ema_s: float, quantile: floa
         full = np.zeros_like(s.theta)
         full[m] = s.theta[m] - np.array(expected)
         sm = _smoothed(full, s.t, m, ema_s)
-        b = np.floor(s.tau_start[m] / bin_s).astype(int)
+        b = np.floor(s.start_c[m] / bin_s).astype(int)
         for kk in np.unique(b):
             dev_by_bin.setdefault(int(kk), []).append(sm[b == kk])
     kf = inflation(n, quantile)
     sigma = np.array([_robust_sigma(np.vstack(dev_by_bin.get(kk, [np.ones((1, N_SIG))]))) * kf
                       for kk in range(len(mean))])
-    return {"start_mean": mean, "start_sigma": sigma}
+    sigma = np.sqrt(sigma ** 2 + _bin_shift(mean) ** 2)
+    tau_mean, tau_sigma = _start_schedule(logs, bin_s, len(mean), kf) if axis == "speed" else ([], [])
+    return {"start_mean": mean, "start_sigma": sigma, "axis": axis, "tau_mean": tau_mean, "tau_sigma": tau_sigma}
+
+
+def _bin_shift(mean: np.ndarray) -> np.ndarray:
+    """(n_bins, N_SIG) how much the mean moves over one bin about bin k, |m_(k+1) - m_(k-1)| / 2 (one-sided
+    at the ends): a start that does what the type's starts do one bin earlier or later (a light-off at
+    another speed) is still healthy, and where the curve is steep that is more than the calibration's
+    few starts show."""
+    if len(mean) < 2:
+        return np.zeros_like(mean)
+    padded = np.vstack([mean[:1], mean, mean[-1:]])
+    return np.abs(padded[2:] - padded[:-2]) / 2.0
+
+
+def _start_schedule(logs: list[LogSamples], bin_width: float, n_bins: int, kf: float,
+                    floor_s: float = 0.5) -> tuple[list, list]:
+    """When healthy starts reach each speed bin: the mean over logs of the time the start first entered
+    bin k, and its spread (inflated, at least floor_s). A start later than that is slow or hung, and its
+    theta at that speed is not a healthy start's (AbsoluteTest holds the start's evidence there)."""
+    first: list[list[float]] = [[] for _ in range(n_bins)]
+    for s in logs:
+        m = s.starting
+        if not m.any():
+            continue
+        b = np.floor(s.start_c[m] / bin_width).astype(int)
+        tau = s.tau_start[m]
+        for k in range(n_bins):
+            hit = np.flatnonzero(b == k)
+            if len(hit):
+                first[k].append(float(tau[hit[0]]))
+    mean = [float(np.mean(f)) if f else 0.0 for f in first]
+    sd = [max(float(np.std(f, ddof=1)) * kf if len(f) > 1 else floor_s, floor_s) for f in first]
+    return mean, sd
 
 
 def fit_healthy_sigma(logs: list[LogSamples], quantile: float = 0.2, floor_sigma: float = 0.05) -> np.ndarray:

@@ -21,6 +21,7 @@ class LogSamples:
     source: str
     t: np.ndarray          # (n,) s
     mode: np.ndarray       # (n,) raw mode index
+    start_c: np.ndarray    # (n,) the start coordinate (Diagnoser.start_coordinate), < 0 when not starting
     tau_start: np.ndarray  # (n,) s since the start began, < 0 when not starting
     phi: np.ndarray        # (n, N_PHI) operating-point regressors (reference.operating_point)
     theta: np.ndarray      # (n, 7) health parameters and delivered fuel flow
@@ -35,7 +36,7 @@ class LogSamples:
 
     @property
     def starting(self) -> np.ndarray:
-        return np.isin(self.mode, (1.0, 2.0)) & (self.tau_start >= 0.0)
+        return np.isin(self.mode, (1.0, 2.0)) & (self.start_c >= 0.0)
 
 
 def collect(path, config: dict, problems: list | None = None) -> list[LogSamples]:
@@ -58,8 +59,9 @@ def collect(path, config: dict, problems: list | None = None) -> list[LogSamples
         ul = d.held_inputs
         x = step.state
         theta = np.append(x[5:11], x[3]) * inv_scale
-        runs[-1].append((m.t, ul[0], ul[8], operating_point(ul[3], ul[4], d.oil_temp_c, ul[6], ul[7]), theta,
-                         d.signature.settled(m.t), step.signature, 1.0 - step.posterior_list[0]))
+        phi = operating_point(ul[3], ul[4], d.oil_temp_c, ul[6], ul[7])
+        runs[-1].append((m.t, ul[0], d.start_coordinate, ul[8], phi, theta, d.signature.settled(m.t),
+                         step.signature, 1.0 - step.posterior_list[0]))
 
     pipe.observers.append(observe)
     for msg in read_frames(path, problems):
@@ -70,6 +72,7 @@ def collect(path, config: dict, problems: list | None = None) -> list[LogSamples
     for i, run in enumerate(r for r in runs if r):
         cols = list(zip(*run))
         out.append(LogSamples(f"{path}" + (f"#{i}" if i else ""), np.array(cols[0]), np.array(cols[1]),
-                              np.array(cols[2]), np.array(cols[3]).reshape(-1, N_PHI), np.array(cols[4]),
-                              np.array(cols[5], bool), np.array(cols[6]), np.array(cols[7]), raised))
+                              np.array(cols[2]), np.array(cols[3]), np.array(cols[4]).reshape(-1, N_PHI),
+                              np.array(cols[5]), np.array(cols[6], bool), np.array(cols[7]), np.array(cols[8]),
+                              raised))
     return out

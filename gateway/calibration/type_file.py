@@ -24,6 +24,7 @@ import numpy as np
 
 from gateway.calibration import reference_fit as rf
 from gateway.calibration.samples import LogSamples, collect
+from gateway.diagnosis.reference import TypeReference
 from gateway.diagnosis.signature import SIGNATURE_NAMES
 from gateway.errors import UsageError
 
@@ -88,9 +89,14 @@ def _reference_table(steady: dict, start: dict, cfg_ref: dict) -> dict:
             "sigma_unit": np.round(steady["sigma_unit"], 6).tolist(),
             "sigma_within": np.round(steady["sigma_within"], 6).tolist(),
             "sigma_cycle": np.round(steady["sigma_cycle"], 6).tolist(),
+            "start_axis": str(cfg_ref["start_axis"]),
             "start_bin_s": float(cfg_ref["start_bin_s"]),
+            "start_bin_speed": float(cfg_ref["start_bin_speed"]),
             "start_mean": np.round(start["start_mean"], 6).tolist(),
             "start_sigma": np.round(np.maximum(start["start_sigma"], 1e-6), 6).tolist(),
+            "start_tau_mean": np.round(start["tau_mean"], 4).tolist(),
+            "start_tau_sigma": np.round(start["tau_sigma"], 4).tolist(),
+            "start_late_z": float(cfg_ref["start_late_z"]),
             "ema_s": float(cfg_ref["ema_s"]),
             "ambient_leverage": np.round(steady["ambient_leverage"], 9).tolist(),
             "evidence_weight": float(cfg_ref["evidence_weight"])}
@@ -134,7 +140,8 @@ def calibrate_type(paths: list, cfg: dict, hold_out: int = 4, widen: float = 1.3
         steady = rf.fit_steady(logs, ema_s, quantile)
     except ValueError as exc:
         raise UsageError(f"{', '.join(fit)}: {exc}; give whole healthy cycles with steady running") from None
-    start = rf.fit_start(logs, float(cfg1["reference"]["start_bin_s"]), ema_s, quantile)
+    start_ref = TypeReference.from_config(cfg1["reference"])
+    start = rf.fit_start(logs, start_ref.start_bin, ema_s, quantile, start_ref.start_axis)
     bad = rf.unit_offset_outliers(steady["unit_offsets"])
     if bad:
         text = "; ".join(f"{steady['sources'][i]}: {SIGNATURE_NAMES[j]} {z:.1f} spreads from the other logs"
@@ -184,7 +191,8 @@ def _quality_lines(steady: dict, start: dict, tables: dict) -> list[str]:
     for j, n in enumerate(names):
         lines.append(f"  {n:14s} {steady['sigma_unit'][j]:9.3g} {steady['sigma_within'][j]:9.3g} "
                      f"{steady['sigma_cycle'][j]:9.3g} {hs[j]:9.3g}")
-    lines.append(f"start reference: {len(start['start_mean'])} bins of the time since the start began")
+    lines.append(f"start reference: {len(start['start_mean'])} bins of the start's "
+                 f"{'speed' if start.get('axis') == 'speed' else 'time'}")
     return lines
 
 
@@ -210,4 +218,6 @@ def _toml_value(v) -> str:
         return "true" if v else "false"
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(a) for a in v) + "]"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     return repr(float(v))

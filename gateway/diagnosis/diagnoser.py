@@ -15,12 +15,12 @@ from gateway.contract import FAULTS, HYPOTHESES
 from gateway.diagnosis.alarms import AlarmLatch, FaultEvent
 from gateway.diagnosis.classifier import (GaussianMixtureLikelihood, RecursiveClassifier, decide_risk,
                                           decide_threshold, transition_matrix)
-from gateway.diagnosis.reference import (AbsoluteLikelihood, AbsoluteTest, TypeReference, UnitHistory,
-                                         OIL_TEMP_REF_C, fault_directions, fuse)
+from gateway.diagnosis.reference import (AbsoluteLikelihood, AbsoluteTest, StartCoordinate, TypeReference,
+                                         UnitHistory, OIL_TEMP_REF_C, fault_directions, fuse)
 from gateway.diagnosis.signature import SIGNATURE_NAMES, START_MODES, STEADY_MODES, SignatureTracker
 from gateway.estimation.ekf import Ekf, std_of
 from gateway.estimation.model import HEALTH as HEALTH_SLICE
-from gateway.estimation.model import IA, IW, N_STATE, STATE_NAMES, ApuModel, ModelParams
+from gateway.estimation.model import IA, IN, IW, N_STATE, STATE_NAMES, ApuModel, ModelParams
 from gateway.faults.catalogue import FaultCatalogue
 from gateway.records import MadeOnAccess, MeasurementVector
 
@@ -147,8 +147,10 @@ class Diagnoser:
         self.hold_evidence_weight = float(cc.get("hold_evidence_weight", 1.0))
         # the reference from outside the run (the type's healthy theta, the unit's history)
         rc = config["reference"]
-        self.reference = AbsoluteTest(TypeReference.from_config(rc), AbsoluteLikelihood(HYPOTHESES, cc),
-                                      history, float(rc["evidence_weight"]))
+        type_ref = TypeReference.from_config(rc)
+        self.reference = AbsoluteTest(type_ref, AbsoluteLikelihood(HYPOTHESES, cc), history,
+                                      float(rc["evidence_weight"]), float(sc["warmup_s"]))
+        self._start_c = StartCoordinate(type_ref.start_axis, self.model.p.n_ref)
         self._inv_scale = 1.0 / np.asarray(sc["scale"], float)
         self.prior_fault = float(rc["prior_fault"])
         self._oil_temp = OIL_TEMP_REF_C
@@ -183,6 +185,12 @@ class Diagnoser:
         """The inputs the last step used (INPUT_NAMES order, each the last valid value), then the time
         since the start began (s, < 0 when not starting). Read only."""
         return self._ul
+
+    @property
+    def start_coordinate(self) -> float:
+        """Where the last step was in its start, for the start reference (reference.StartCoordinate);
+        -1 outside a start."""
+        return self._start_c.value
 
     @property
     def oil_temp_c(self) -> float:
@@ -259,7 +267,8 @@ class Diagnoser:
         oil_t = m.aux.get("oil_temp")
         if oil_t is not None:
             self._oil_temp = oil_t                       # the last valid value, held
-        abs_ll = self.reference.step(dt, theta, mode, ul[8], ul, self._oil_temp, self.signature.settled(t))
+        start_c = self._start_c.step(mode in START_MODES and ul[8] >= 0.0, ul[8], float(x[IN]))
+        abs_ll = self.reference.step(dt, theta, mode, start_c, ul, self._oil_temp, self.signature.settled(t))
         post_l = fuse(clf.posterior_list, abs_ll, self.prior_fault)       # within-run posterior x the absolute likelihood
         self._posterior = post_l
         post = np.array(post_l)

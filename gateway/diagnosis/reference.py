@@ -7,12 +7,18 @@ the delivered fuel flow, SIGNATURE_NAMES order) against a reference from outside
 
     theta_type(regime)    the type's healthy theta, calibrated on healthy logs of the type (never of the
                           unit under test; `apugw calibrate` writes it as the table [reference]):
-        start   the mean over healthy starts at the time tau since the start began, interpolated
-                between bins of start_bin_s (a bin no healthy start reached has no reference)
+        start   the mean over healthy starts at the start coordinate c, interpolated between bins of
+                width start_bin (a bin no healthy start reached has no reference); c is start_axis:
+                  "speed"  the highest rotor speed of this start so far, N / n_ref (what a start's EGT,
+                           fuel and vibration follow: the light-off, the starter's assist, a critical
+                           speed; starts that run slower or faster line up)
+                  "time"   the time since the start began, s
         steady  phi^T C,  phi = [1, L/100, B/100, (T_oil - 60)/10, (T_in - 288.15)/10, (p_amb - 101.325)/10]
                 (generator load L kW, bleed B %, oil temperature degC), outside operating-point holds
-    delta_unit            the unit's own steady offset, from its healthy cycles (UnitHistory; 0 for a
-                          new unit), shrunk towards the type:
+    delta_unit            the unit's own offset, from its healthy cycles (UnitHistory; 0 for a new unit),
+                          shrunk towards the type; in the start per bin of the start coordinate
+                          (UnitHistory.start_offset; learned and applied only once the filter has
+                          converged, warmup_s after the start began), in steady running:
         delta = n s_u^2 / (n s_u^2 + s_c^2) mean_i d_i,   var = s_u^2 s_c^2 / (n s_u^2 + s_c^2)
                 (d_i the mean steady deviation of healthy cycle i, s_u the type's unit-to-unit spread,
                 s_c the scatter of one cycle's mean)
@@ -39,7 +45,7 @@ is combined with the within-run posterior statically (gateway.diagnosis.diagnose
 (p_0 = prior_fault: the probability that a unit arrives with F_i, which the within-run posterior, sinking to
 its HMM's per-step onset floor, does not carry). The fault magnitudes' spread here is at least the magnitude
 itself: a fault found at power-on may have grown to any size. Where no reference applies (an operating-point hold or the settling after the start, shutdown, a start
-bin that no healthy start reached) the last l is held: a fault does not vanish when it cannot be measured.
+bin that no healthy start reached, a start later than healthy starts at its speed) the last l is held: a fault does not vanish when it cannot be measured.
 """
 
 from __future__ import annotations
@@ -56,6 +62,25 @@ N_SIG = len(SIGNATURE_NAMES)
 
 
 OIL_TEMP_REF_C = 60.0
+START_AXES = ("time", "speed")
+
+
+class StartCoordinate:
+    """Where a start is, for its reference: c_k = tau_k (time since the start began) or
+    c_k = max(c_(k-1), N_k / n_ref) (the highest speed of this start so far); -1 outside a start."""
+
+    def __init__(self, axis: str, n_ref: float):
+        self.axis, self.n_ref = axis, float(n_ref)
+        self.value = -1.0
+
+    def step(self, starting: bool, tau: float, speed_rpm: float) -> float:
+        if not starting:
+            self.value = -1.0
+        elif self.axis == "time":
+            self.value = tau
+        else:
+            self.value = max(self.value, speed_rpm / self.n_ref, 0.0)
+        return self.value
 
 
 def operating_point(load_kw: float, bleed_pct: float, oil_temp_c: float, inlet_k: float, p_amb_kpa: float
@@ -80,12 +105,16 @@ class TypeReference:
     sigma_unit: np.ndarray        # (N_SIG,) unit-to-unit spread of a cycle's mean steady deviation
     sigma_within: np.ndarray      # (N_SIG,) scatter of the smoothed deviation within a cycle
     sigma_cycle: np.ndarray       # (N_SIG,) scatter of one cycle's mean deviation (a unit's cycle to cycle)
-    start_bin_s: float
-    start_mean: np.ndarray        # (n_bins, N_SIG) mean theta at bin centres (tau = (k + 1/2) bin_s)
+    start_bin: float              # the bins' width on the start coordinate (s or a fraction of n_ref)
+    start_mean: np.ndarray        # (n_bins, N_SIG) mean theta at bin centres (c = (k + 1/2) start_bin)
     start_sigma: np.ndarray       # (n_bins, N_SIG) spread of theta between healthy starts there
     ema_s: float
     calibrated: bool              # False: no [reference] fitted, the test is off
     ambient_leverage: np.ndarray  # (3, 3) (X^T X)^-1 of the calibration logs' [1, dT, dp] design
+    start_axis: str = "time"      # the start coordinate: "time" (s since the start began) or "speed"
+    start_tau_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (n_bins,) when healthy starts reach a bin
+    start_tau_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n_bins,) its spread, s
+    start_late_z: float = 4.0
 
     @classmethod
     def from_config(cls, rc: dict) -> "TypeReference":
@@ -95,9 +124,16 @@ class TypeReference:
         if start_mean.shape != start_sigma.shape:
             from gateway.errors import UsageError
             raise UsageError(f"[reference] start_mean has {len(start_mean)} bins, start_sigma {len(start_sigma)}")
+        axis = str(rc.get("start_axis", "time"))
+        if axis not in START_AXES:
+            from gateway.errors import UsageError
+            raise UsageError(f"reference.start_axis = {axis!r}: use one of {', '.join(START_AXES)}")
+        width = float(rc["start_bin_speed"] if axis == "speed" else rc["start_bin_s"])
         return cls(coef, np.asarray(rc["sigma_unit"], float), np.asarray(rc["sigma_within"], float),
-                   np.asarray(rc["sigma_cycle"], float), float(rc["start_bin_s"]), start_mean, start_sigma,
-                   float(rc["ema_s"]), bool(rc["calibrated"]), np.asarray(rc["ambient_leverage"], float).reshape(3, 3))
+                   np.asarray(rc["sigma_cycle"], float), width, start_mean, start_sigma,
+                   float(rc["ema_s"]), bool(rc["calibrated"]), np.asarray(rc["ambient_leverage"], float).reshape(3, 3),
+                   axis, np.asarray(rc.get("start_tau_mean", []), float),
+                   np.asarray(rc.get("start_tau_sigma", []), float), float(rc.get("start_late_z", 4.0)))
 
     def leverage(self, phi: list[float]) -> float:
         """x^T (X^T X)^-1 x, x = [1, dT/10, dp/10]: how far this ambient is from the calibration logs'."""
@@ -108,12 +144,20 @@ class TypeReference:
         """theta_type at an operating point (signature units)."""
         return np.asarray(phi) @ self.steady_coef
 
-    def start(self, tau: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(mean, spread) of a healthy start's theta at tau s after the start began, linear between bin
+    def late(self, c: float, tau: float) -> bool:
+        """Whether a start at coordinate c after tau s is later than healthy starts (speed axis only):
+        tau > tau_mean(bin) + start_late_z tau_sigma(bin)."""
+        k = int(c / self.start_bin) if c >= 0.0 else -1
+        if not 0 <= k < len(self.start_tau_mean):
+            return False
+        return tau > self.start_tau_mean[k] + self.start_late_z * self.start_tau_sigma[k]
+
+    def start(self, c: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(mean, spread) of a healthy start's theta at the start coordinate c, linear between bin
         centres; None past the last bin (no healthy start was still starting there)."""
         n = len(self.start_mean)
-        pos = tau / self.start_bin_s - 0.5
-        if n == 0 or tau < 0.0 or pos > n - 1:
+        pos = c / self.start_bin - 0.5
+        if n == 0 or c < 0.0 or pos > n - 1:
             return None
         k = min(max(int(math.floor(pos)), 0), n - 1)
         if pos <= 0.0 or k == n - 1:
@@ -126,22 +170,38 @@ class TypeReference:
 @dataclass(frozen=True)
 class CycleReference:
     """What one healthy cycle tells of its unit: the means of theta and phi over its settled steady
-    samples (d_i = theta_mean - phi_mean^T C for any calibration C: the steady reference is linear)."""
+    samples (d_i = theta_mean - phi_mean^T C for any calibration C: the steady reference is linear), and
+    the mean theta of its start in each bin of width start_bin of the start coordinate (NaN: no sample)."""
 
     theta_mean: tuple[float, ...]
     phi_mean: tuple[float, ...]
     samples: int
+    start_bin: float = 0.0
+    start_theta: tuple = ()          # (n_bins,) tuples of N_SIG
 
     def deviation(self, ref: TypeReference) -> np.ndarray:
         return np.asarray(self.theta_mean) - ref.steady(list(self.phi_mean))
 
+    def start_deviation(self, ref: TypeReference) -> np.ndarray | None:
+        """(n_bins, N_SIG) this start's mean theta less the type's, per bin (NaN where it had none);
+        None when its bins are not the reference's."""
+        n = len(ref.start_mean)
+        if n == 0 or self.start_bin != ref.start_bin or len(self.start_theta) != n:
+            return None
+        return np.asarray(self.start_theta, float) - ref.start_mean
+
     def as_dict(self) -> dict:
-        return {"theta_mean": list(self.theta_mean), "phi_mean": list(self.phi_mean), "samples": self.samples}
+        d = {"theta_mean": list(self.theta_mean), "phi_mean": list(self.phi_mean), "samples": self.samples}
+        if self.start_theta:
+            d["start_bin"] = self.start_bin
+            d["start_theta"] = [[None if math.isnan(v) else v for v in row] for row in self.start_theta]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "CycleReference":
+        start = tuple(tuple(float("nan") if v is None else float(v) for v in row) for row in d.get("start_theta", ()))
         return cls(tuple(float(v) for v in d["theta_mean"]), tuple(float(v) for v in d["phi_mean"]),
-                   int(d["samples"]))
+                   int(d["samples"]), float(d.get("start_bin", 0.0)), start)
 
 
 @dataclass
@@ -169,6 +229,21 @@ class UnitHistory:
         sc2 = np.maximum((prior_dof * sc2 + ss) / (prior_dof + n - 1), sc2 / 4.0)
         gain = n * su2 / (n * su2 + sc2)
         return gain * mean, su2 * sc2 / (n * su2 + sc2), sc2
+
+    def start_offset(self, ref: TypeReference) -> np.ndarray:
+        """(n_bins, N_SIG) the unit's own start deviation per bin, shrunk towards the type's (0) as the
+        steady offset is: gain = n / (n + r^2), n its starts with a sample in the bin, r = sigma_cycle /
+        sigma_unit of the steady reference (how much one cycle scatters against how much units differ)."""
+        n_bins = len(ref.start_mean)
+        devs = [d for d in (c.start_deviation(ref) for c in self.cycles) if d is not None]
+        if not devs or n_bins == 0:
+            return np.zeros((n_bins, N_SIG))
+        d = np.array(devs)                                           # (cycles, n_bins, N_SIG)
+        have = np.isfinite(d)
+        n = have.sum(axis=0)
+        mean = np.where(n > 0, np.nansum(np.where(have, d, 0.0), axis=0) / np.maximum(n, 1), 0.0)
+        r2 = (ref.sigma_cycle / np.maximum(ref.sigma_unit, 1e-12)) ** 2
+        return n / (n + r2) * mean
 
 
 def fault_directions(cc: dict, d: int = N_SIG) -> list[tuple[str, np.ndarray, float, float, float]]:
@@ -225,9 +300,12 @@ class AbsoluteLikelihood:
         self.logw = np.log(np.array([w for *_, w in comps]))
         self.inflation = float(cc["unknown_inflation"])
         self.i_unknown = h_index["unknown"]
+        self.i_hung = h_index.get("hung_start")
 
-    def loglik(self, dev: np.ndarray, lam: np.ndarray) -> np.ndarray:
-        """(n_hyp,) log-likelihoods up to a common constant; healthy is hypothesis 0."""
+    def loglik(self, dev: np.ndarray, lam: np.ndarray, starting: bool = False) -> np.ndarray:
+        """(n_hyp,) log-likelihoods up to a common constant; healthy is hypothesis 0. starting: dev is
+        measured against the start reference, where hung_start's likelihood is the mixture of healthy's
+        and unknown's (its own direction, the acceleration deficit, is not in this test)."""
         R = dev[None, :] - self.mu[:, None] * self.U                # (C, d): r_c
         A = R * lam                                                  # D^-1 r_c
         g = (self.U * self.U) @ lam                                  # u_c^T D^-1 u_c
@@ -243,6 +321,10 @@ class AbsoluteLikelihood:
         out[0] = -0.5 * q0
         k = int(np.count_nonzero(lam))
         out[self.i_unknown] = -0.5 * q0 / self.inflation - 0.5 * k * math.log(self.inflation)
+        if starting and self.i_hung is not None:
+            # a hung start bends the whole start curve in no direction known beforehand: as likely as
+            # healthy or as the broad alternative, whichever the deviation favours (half each)
+            out[self.i_hung] = float(np.logaddexp(out[0], out[self.i_unknown])) - math.log(2.0)
         return out
 
 
@@ -250,7 +332,10 @@ class AbsoluteTest:
     """Per step: the deviation from the type's (and unit's) reference and its log-likelihoods."""
 
     def __init__(self, ref: TypeReference, likelihood: AbsoluteLikelihood, history: UnitHistory | None = None,
-                 weight: float = 1.0):
+                 weight: float = 1.0, converged_after_s: float = 5.0):
+        """converged_after_s: the time from the first measurement the filter's health estimates take to
+        converge ([signature] warmup_s); the unit's start offset is learned and applied only after it."""
+        self.converged_after_s = float(converged_after_s)
         self.ref = ref
         self.lik = likelihood
         self.weight = float(weight)
@@ -266,8 +351,12 @@ class AbsoluteTest:
         self._sum_theta = np.zeros(N_SIG)            # sums over settled steady samples (the cycle's record)
         self._sum_phi = np.zeros(N_PHI)
         self._n_steady = 0
+        n_bins = len(ref.start_mean)
+        self.start_offset = self.history.start_offset(ref)  # (n_bins, N_SIG) the unit's own start
+        self._start_sum = np.zeros((n_bins, N_SIG))        # the start's sums per bin (the cycle's record)
+        self._start_n = np.zeros(n_bins)
 
-    def step(self, t_dt: float, theta: np.ndarray, mode: float, tau_start: float, u: list, oil_temp_c: float,
+    def step(self, t_dt: float, theta: np.ndarray, mode: float, start_c: float, u: list, oil_temp_c: float,
              steady_ok: bool) -> np.ndarray:
         """The held or new log-likelihoods (n_hyp,), already weighted (w l). theta in signature units."""
         regime, expected, sigma2 = "none", None, None
@@ -281,13 +370,18 @@ class AbsoluteTest:
             regime = "steady"
             raw = theta - self.ref.steady(phi)
             expected, sigma2 = self.delta_unit, self._steady_sigma(phi)
-        elif mode in START_MODES and tau_start >= 0.0 and self.ref.calibrated:
-            got = self.ref.start(tau_start)
+        elif mode in START_MODES and start_c >= 0.0 and self.ref.calibrated and not self.ref.late(start_c, u[8]):
+            got = self.ref.start(start_c)                # (u[8]: the time since the start began)
             if got is not None:
                 regime = "start"
                 mean, spread = got
                 raw = theta - mean
                 expected, sigma2 = np.zeros(N_SIG), spread ** 2      # the spread between starts, smoothed
+                if u[8] >= self.converged_after_s:               # the unit's own start, where it shows
+                    k = min(int(start_c / self.ref.start_bin), len(self.start_offset) - 1)
+                    self._start_sum[k] += theta
+                    self._start_n[k] += 1
+                    expected = self.start_offset[k]
         if regime == "none":
             return self.loglik                          # held: no reference applies here
         x = raw - expected
@@ -298,7 +392,7 @@ class AbsoluteTest:
             self.dev = self.dev + (x - self.dev) * g
         self.regime = regime
         lam = self.mask / np.maximum(sigma2, 1e-12)
-        ll = self.lik.loglik(self.dev, lam)
+        ll = self.lik.loglik(self.dev, lam, regime == "start")
         self.loglik = self.weight * (ll - ll.max())
         return self.loglik
 
@@ -320,7 +414,10 @@ class AbsoluteTest:
         n = self._n_steady
         if n < min_samples:
             return None
-        return CycleReference(tuple((self._sum_theta / n).tolist()), tuple((self._sum_phi / n).tolist()), n)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            start = self._start_sum / self._start_n[:, None]      # NaN in a bin without a sample
+        return CycleReference(tuple((self._sum_theta / n).tolist()), tuple((self._sum_phi / n).tolist()), n,
+                              self.ref.start_bin if len(start) else 0.0, tuple(tuple(r) for r in start.tolist()))
 
 
 def fuse(posterior_rel: list[float], abs_loglik: np.ndarray, prior_fault: float) -> list[float]:
@@ -333,5 +430,5 @@ def fuse(posterior_rel: list[float], abs_loglik: np.ndarray, prior_fault: float)
     return [v / tot for v in p] if tot > 0.0 else list(posterior_rel)
 
 
-__all__ = ["TypeReference", "CycleReference", "UnitHistory", "AbsoluteLikelihood", "AbsoluteTest", "fault_directions",
+__all__ = ["StartCoordinate", "START_AXES", "TypeReference", "CycleReference", "UnitHistory", "AbsoluteLikelihood", "AbsoluteTest", "fault_directions",
            "operating_point", "fuse", "N_PHI"]
