@@ -1,5 +1,6 @@
-"""`apugw fleet`: many units' recorded cycles on a Dask cluster give the trend store one serial pass of
-`apugw replay --unit` gives, row for row; a damaged log is reported and skipped, the rest go on.
+"""`apugw fleet`: many units' recorded cycles on a Dask cluster give the trend store and the fault history
+one serial pass of `apugw replay --unit` gives, row for row; a damaged log is reported and skipped, the
+rest go on.
 
 The logs are simulated cycles (bench ECU, 60-120 s) of three units, one of them degrading, one with an
 EGT over-temperature raised and cleared, and one log damaged in the middle. The clusters are real: a
@@ -49,6 +50,17 @@ def store_rows(path: Path) -> dict:
         db.close()
 
 
+def history_rows(path: Path) -> dict:
+    """Everything in a fault history `apugw replay --unit` writes (the fleet's log sources aside)."""
+    db = sqlite3.connect(str(path))
+    try:
+        return {t: db.execute(f"SELECT * FROM {t} ORDER BY {o}").fetchall() for t, o in
+                (("events", "id"), ("codes", "unit, fault"), ("freeze_frames", "unit, fault"),
+                 ("cycles", "unit, cycle"))}
+    finally:
+        db.close()
+
+
 def _damage_a_chunk(path: Path) -> None:
     """Zero 64 bytes inside the compressed data of the first chunk past the middle of the file (a
     message index there would not do: the sequential reader does not need it, nothing is lost)."""
@@ -68,7 +80,11 @@ def _damage_a_chunk(path: Path) -> None:
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
     """logs/SN1 (3 degrading cycles), logs/SN2 (healthy, then an EGT over-temperature), logs/SN3 (healthy,
-    then a copy damaged in the middle); and the serial pass: `apugw replay --unit` over the good logs."""
+    then a copy damaged in the middle); and the serial pass: `apugw replay --unit` over the good logs.
+
+    The fault history's serial pass gives each replay a trend store of its own: the fleet diagnoses each
+    log as a new unit (its tasks run at once), so the replay's reference is not narrowed by the unit's
+    healthy history either; the fault history is the one file, written log after log."""
     root = tmp_path_factory.mktemp("fleet")
     logs = root / "logs"
     assert main(["sim", "--cycles", "3", "--degrade", "bearing", "--rate", "1.0", "--duration", "60", "--seed", "5",
@@ -82,46 +98,61 @@ def fleet(tmp_path_factory):
     _damage_a_chunk(bad)
     good = sorted(p for p in logs.rglob("*.mcap") if p != bad)
     serial = root / "serial.sqlite"
+    faults = root / "serial-faults.sqlite"
     raised: dict[str, set] = {}
-    for p in good:                                                 # path order: each unit's cycle order
-        rc, out = _quiet(["replay", str(p), "--unit", p.parent.name, "--store", str(serial), "--json"])
+    for i, p in enumerate(good):                                   # path order: each unit's cycle order
+        rc, out = _quiet(["replay", str(p), "--unit", p.parent.name, "--store", str(serial), "--json",
+                          "--history", str(root / "scratch-faults.sqlite")])
         assert rc == 0
         for line in out.splitlines():
             ev = json.loads(line).get("event")
             if ev and ev["kind"] == "raised":
                 raised.setdefault(p.parent.name, set()).add(ev["fault"])
-    return {"root": root, "logs": logs, "bad": bad, "good": good, "serial": serial, "raised": raised}
+        assert _quiet(["replay", str(p), "--unit", p.parent.name, "--store", str(root / f"scratch-{i}.sqlite"),
+                       "--history", str(faults)])[0] == 0
+    rows = history_rows(faults)
+    assert [r for r in rows["events"] if r[4] == "raised"]          # the history is not empty
+    assert max(r[4] for r in rows["codes"]) >= 2                    # a count carried from one log to the next
+    return {"root": root, "logs": logs, "bad": bad, "good": good, "serial": serial, "raised": raised,
+            "faults": faults}
 
 
-def _check_fleet_output(fleet, rc: int, out: str, store: Path) -> dict:
+def _check_fleet_output(fleet, rc: int, out: str, store: Path, history: Path) -> dict:
     assert rc == 1                                                 # one log failed
     report = json.loads(out)
     assert [f["path"] for f in report["failed"]] == [str(fleet["bad"].resolve())]
     assert "damaged log" in report["failed"][0]["reason"] and "byte" in report["failed"][0]["reason"]
     assert report["logs"] == len(fleet["good"]) + 1 and report["ok"] == len(fleet["good"])
     assert store_rows(store) == store_rows(fleet["serial"])        # the serial pass, row for row
+    assert history_rows(history) == history_rows(fleet["faults"])   # the fault history too
     units = {u["unit"]: u for u in report["units"]}
     assert set(units) == {"SN1", "SN2", "SN3"}
     assert units["SN3"]["failed"] == 1 and units["SN3"]["logs"] == 1
+    db = sqlite3.connect(str(fleet["faults"]))
     for name, u in units.items():                                  # the faults the serial replays raised
         assert set(u["active_faults"]) | set(u["previous_faults"]) == fleet["raised"].get(name, set())
         assert u["cycles"] == sum(1 for p in fleet["good"] if p.parent.name == name)
+        codes = db.execute("SELECT fault FROM codes WHERE unit = ?", (name,)).fetchall()
+        assert sorted(u["active_faults"] + u["previous_faults"]) == sorted(c[0] for c in codes)   # the history's
+    db.close()
     return report
 
 
 def test_fleet_on_a_local_cluster_equals_the_serial_replays(fleet, tmp_path):
-    store = tmp_path / "fleet.sqlite"
+    store, history = tmp_path / "fleet.sqlite", tmp_path / "faults.sqlite"
     png = tmp_path / "fleet.png"
-    rc, out = _quiet(["fleet", str(fleet["logs"]), "--store", str(store), "--workers", "2", "--json",
-                      "--png", str(png)])
-    report = _check_fleet_output(fleet, rc, out, store)
+    rc, out = _quiet(["fleet", str(fleet["logs"]), "--store", str(store), "--history", str(history), "--workers", "2",
+                      "--json", "--png", str(png)])
+    report = _check_fleet_output(fleet, rc, out, store, history)
     assert report["workers"] == 2
     assert "egt_overtemp" in fleet["raised"].get("SN2", set())     # the fixture does show a fault
     assert png.stat().st_size > 10000
-    # the same logs again: nothing new (the store's source keys are the replay's)
-    rc, out = _quiet(["fleet", str(fleet["logs"] / "SN1"), "--store", str(store), "--workers", "1", "--json"])
-    assert rc == 0 and json.loads(out)["new_records"] == {"SN1": 0}
+    # the same logs again: nothing new (the store's source keys are the replay's), no fault counted twice
+    rc, out = _quiet(["fleet", str(fleet["logs"] / "SN2"), "--store", str(store), "--history", str(history),
+                      "--workers", "1", "--json"])
+    assert rc == 0 and json.loads(out)["new_records"] == {"SN2": 0}
     assert store_rows(store) == store_rows(fleet["serial"])
+    assert history_rows(history) == history_rows(fleet["faults"])
 
 
 @pytest.fixture(scope="module")
@@ -159,10 +190,10 @@ def scheduler_and_worker(tmp_path_factory):
 
 
 def test_fleet_on_a_scheduler_and_worker_processes(fleet, scheduler_and_worker, tmp_path):
-    store = tmp_path / "fleet.sqlite"
-    rc, out = _quiet(["fleet", str(fleet["logs"]), "--store", str(store), "--scheduler", scheduler_and_worker,
-                      "--json"])
-    assert _check_fleet_output(fleet, rc, out, store)["workers"] == 1
+    store, history = tmp_path / "fleet.sqlite", tmp_path / "faults.sqlite"
+    rc, out = _quiet(["fleet", str(fleet["logs"]), "--store", str(store), "--history", str(history),
+                      "--scheduler", scheduler_and_worker, "--json"])
+    assert _check_fleet_output(fleet, rc, out, store, history)["workers"] == 1
     # --unit-from meta: a log the gateway recorded with --unit carries it; the simulator's logs do not
     recorded = tmp_path / "recorded.mcap"
     serial = tmp_path / "serial-meta.sqlite"
@@ -171,7 +202,8 @@ def test_fleet_on_a_scheduler_and_worker_processes(fleet, scheduler_and_worker, 
     assert _quiet(["replay", str(recorded), "--unit", "SN77", "--store", str(serial)])[0] == 0
     meta_store = tmp_path / "meta.sqlite"
     rc, out = _quiet(["fleet", str(recorded), str(fleet["good"][1]), "--unit-from", "meta", "--store",
-                      str(meta_store), "--scheduler", scheduler_and_worker, "--json"])
+                      str(meta_store), "--history", str(tmp_path / "meta-faults.sqlite"),
+                      "--scheduler", scheduler_and_worker, "--json"])
     report = json.loads(out)
     assert rc == 1 and [u["unit"] for u in report["units"]] == ["SN77"]
     assert [f["path"] for f in report["failed"]] == [str(fleet["good"][1].resolve())]
@@ -180,20 +212,26 @@ def test_fleet_on_a_scheduler_and_worker_processes(fleet, scheduler_and_worker, 
 
 
 def test_results_written_in_cycle_order_whatever_order_they_arrive_in(fleet, tmp_path):
-    """The client's writer, fed the workers' results last first, fills the store as the serial pass."""
+    """The client's writer, fed the workers' results last first, fills the store and the fault history
+    as the serial pass."""
+    from gateway.faults import FaultCatalogue
     from gateway.fleet.client import OrderedWriter, find_logs, make_tasks, run_serial
+    from gateway.fleet.history import FleetFaultHistory
     from gateway.trend.store import TrendStore
+    order = tuple(e.name for e in FaultCatalogue.default())
     tasks = make_tasks(find_logs([str(fleet["logs"])]), "dir")
     assert [Path(t.path) for t in tasks] == sorted(p.resolve() for p in fleet["logs"].rglob("*.mcap"))
-    with TrendStore(tmp_path / "a.sqlite") as a:
-        results = run_serial(tasks, a).results
+    with TrendStore(tmp_path / "a.sqlite") as a, FleetFaultHistory(tmp_path / "fa.sqlite", order) as fa:
+        results = run_serial(tasks, a, fault_history=fa).results
     assert store_rows(tmp_path / "a.sqlite") == store_rows(fleet["serial"])
-    with TrendStore(tmp_path / "b.sqlite") as b:
-        w = OrderedWriter(tasks, b)
+    assert history_rows(tmp_path / "fa.sqlite") == history_rows(fleet["faults"])
+    with TrendStore(tmp_path / "b.sqlite") as b, FleetFaultHistory(tmp_path / "fb.sqlite", order) as fb:
+        w = OrderedWriter(tasks, b, fb)
         for i, r in enumerate(reversed(results)):
             w.arrived(r)
             assert len(w.run.results) == (len(results) if i == len(results) - 1 else 0)
     assert store_rows(tmp_path / "b.sqlite") == store_rows(fleet["serial"])
+    assert history_rows(tmp_path / "fb.sqlite") == history_rows(fleet["faults"])
 
 
 def test_fleet_table_worst_margin_is_the_nearest_limit(fleet):
@@ -242,7 +280,7 @@ def test_natural_cycle_order_and_usage_errors(tmp_path, capsys):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     assert main(["fleet", str(tmp_path / "SN1"), "--scheduler", f"tcp://127.0.0.1:{port}",
-                 "--store", str(tmp_path / "t.sqlite")]) == 2
+                 "--store", str(tmp_path / "t.sqlite"), "--history", str(tmp_path / "f.sqlite")]) == 2
     assert f"tcp://127.0.0.1:{port}: no Dask scheduler answers there" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:                          # --workers and --scheduler exclude each other
         main(["fleet", str(tmp_path), "--workers", "1", "--scheduler", "tcp://127.0.0.1:1"])

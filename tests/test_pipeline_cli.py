@@ -26,7 +26,7 @@ DOCUMENTED_OPTIONS = {
     "monitor": ["-i", "-c"],
     "evaluate": ["--cycles", "--faulty", "--seed", "--beta", "--mismatch", "--noise-scale", "--drop-rate",
                  "--jitter-ms", "--jobs", "--out", "--json", "--executor", "--scheduler"],
-    "fleet": ["--store", "--workers", "--scheduler", "--unit-from", "--json", "--png"],
+    "fleet": ["--store", "--history", "--workers", "--scheduler", "--unit-from", "--json", "--png"],
     "sim": ["--cycles", "--degrade"],
 }
 

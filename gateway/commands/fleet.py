@@ -9,6 +9,7 @@ from pathlib import Path
 
 from gateway.commands.common import add_common_arguments, load_inputs
 from gateway.errors import UsageError
+from gateway.maintenance.history import DEFAULT_HISTORY
 from gateway.trend.store import DEFAULT_STORE
 
 
@@ -48,14 +49,16 @@ class FleetCommand:
     help = "replay and trend many units' recorded cycles on a Dask cluster (local, or tcp://HOST:PORT)"
     description = """\
 Replays every log through the gateway's pipeline, one Dask task per log (decode, diagnose, trend
-record, fault events), and writes the trend records to the trend store in cycle order per unit (the
-logs' path order, numbers compared as numbers). The unit is the log's folder name (logs/SN42/*.mcap,
+record, fault events), and writes the trend records to the trend store and the fault events, codes,
+freeze frames and cycle summaries to the fault history, in cycle order per unit (the logs' path
+order, numbers compared as numbers), as `apugw replay --unit` of each log in that order would; a log
+already in the history is not counted again. The unit is the log's folder name (logs/SN42/*.mcap,
 --unit-from dir) or the `unit` of its apugw metadata (--unit-from meta). Without --workers or
 --scheduler: a local cluster with one single-threaded worker process per core. A log that cannot be
 used is reported with the reason and the others go on; exit 1 if any failed, 2 on bad usage.
 
-Prints the fleet table: per unit, cycles in the store, faults active and previously active, the
-worst margin to a limit and the forecast cycles to it, worst first.
+Prints the fleet table: per unit, cycles in the store, faults active at the end of its newest cycle
+and previously active (the fault history's, of every cycle it holds), the worst margin to a limit and the forecast cycles to it, worst first.
 
 examples:
   apugw fleet logs/ --store logs/trend.sqlite
@@ -68,6 +71,8 @@ examples:
         add_common_arguments(parser)
         parser.add_argument("--store", default=str(DEFAULT_STORE), metavar="FILE",
                             help=f"trend store (default {DEFAULT_STORE})")
+        parser.add_argument("--history", default=str(DEFAULT_HISTORY), metavar="FILE",
+                            help=f"fault history (default {DEFAULT_HISTORY}; see `apugw faults history`)")
         g = parser.add_mutually_exclusive_group()
         g.add_argument("--workers", type=int, metavar="N", help="local cluster of N worker processes (default: cores)")
         g.add_argument("--scheduler", metavar="ADDRESS", help="an existing cluster's scheduler, tcp://HOST:PORT")
@@ -79,7 +84,9 @@ examples:
                             help="without a terminal: a progress line every N logs (default: a tenth of them)")
 
     def run(self, args) -> int:
+        from gateway.faults import FaultCatalogue
         from gateway.fleet.client import find_logs, make_tasks, run_fleet
+        from gateway.fleet.history import FleetFaultHistory
         from gateway.fleet.engine import check_scheduler_address, check_workers, dask_client, require_dask
         from gateway.trend.store import TrendStore
         _db, dbc_path, cfg = load_inputs(args)       # bad DBC or config: said now, before any cluster
@@ -94,24 +101,28 @@ examples:
         config_path = str(Path(args.config).resolve()) if args.config else None
         dbc = str(Path(dbc_path).resolve())
         wall0 = time.perf_counter()
-        with TrendStore(args.store) as store, dask_client(args.workers, args.scheduler) as client:
+        order = tuple(e.name for e in FaultCatalogue.default())
+        with TrendStore(args.store) as store, FleetFaultHistory(args.history, order) as faults, \
+                dask_client(args.workers, args.scheduler) as client:
             n_workers = check_workers(client)
             print(f"apugw fleet: {len(tasks)} logs on {n_workers} worker(s) "
                   f"({args.scheduler or 'local cluster'})", file=sys.stderr)
             progress = _Progress(len(tasks), args.progress_every)
             try:
-                run = run_fleet(client, tasks, store, config_path=config_path, dbc_path=dbc, on_result=progress)
+                run = run_fleet(client, tasks, store, config_path=config_path, dbc_path=dbc, fault_history=faults,
+                                on_result=progress)
             finally:
                 progress.close()
             wall = time.perf_counter() - wall0
-            rows = self._table(cfg, run, store)
+            rows = self._table(cfg, run, store, faults)
         return self._report(args, run, rows, wall, n_workers)
 
     @staticmethod
-    def _table(cfg, run, store):
+    def _table(cfg, run, store, faults):
         from gateway.fleet.table import fleet_table
         units = sorted({r.unit for r in run.results if r.unit is not None})
-        return fleet_table(cfg, run.results, {u: store.records(u, "run") for u in units})
+        return fleet_table(cfg, run.results, {u: store.records(u, "run") for u in units},
+                           {u: faults.faults_of(u) for u in units})
 
     @staticmethod
     def _report(args, run, rows, wall: float, n_workers: int) -> int:

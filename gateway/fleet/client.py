@@ -1,12 +1,12 @@
 """The client side of `apugw fleet`: find the logs, submit one task each, gather them as they complete,
-and write the trend store (and the fault history, once it exists) in cycle order per unit, alone.
+and write the trend store and the fault history in cycle order per unit, alone.
 
 Cycle order is the order of the log paths, compared with their numbers as numbers (`cycle_9` before
 `cycle_10`; logs named by date sort by date): it does not depend on the clock a log was recorded
 with (the simulator's cycles all start at t = 0). Results arrive in any order; a result is written
 once every log before it in that order has arrived (written, or reported as failed), so each unit's
 cycles reach the store in order while the store is filled as the run goes, not all at the end.
-Only this process opens the store: workers never touch it (SQLite on a shared file system is not
+Only this process opens the store and the fault history: workers never touch them (SQLite on a shared file system is not
 safe for many writers, and one writer needs no lock).
 """
 
@@ -56,11 +56,10 @@ def make_tasks(logs: list[Path], unit_from: str) -> list[LogTask]:
 
 
 class NoFaultHistory:
-    """Where each log's fault events go, in cycle order per unit. The per-unit SQLite fault history
-    (issue 17) is not on this branch yet: plug its writer in here (same call, same order)."""
+    """No fault history written (the writer is gateway.fleet.history.FleetFaultHistory: same call)."""
 
-    def add(self, unit: str, source: str, events: list[dict], active: list[str]) -> None:
-        pass
+    def add(self, unit: str, source: str, calls: list) -> bool:
+        return False
 
 
 @dataclass
@@ -98,7 +97,7 @@ class OrderedWriter:
             return
         n = self.store.add(res.unit, res.trend_records, res.source)
         self.run.new_records[res.unit] = self.run.new_records.get(res.unit, 0) + n
-        self.faults.add(res.unit, res.source, res.fault_events, res.active_faults)
+        self.faults.add(res.unit, res.source, res.history_calls)
 
 
 def run_fleet(client, tasks: list[LogTask], store, *, config_path: str | None = None, dbc_path: str | None = None,

@@ -14,8 +14,9 @@ taken as a fraction of the limit, so parameters in K, kPa, mm/s and s compare::
 and the cycles to limit come from the unit's whole trend history in the store (forecast_unit). The
 unit's worst parameter is the one with the fewest forecast cycles to its limit, else the smallest
 margin; units are sorted worst first by the same key (at or past a limit first, then forecast cycles,
-then margin). Active faults: latched at the end of the unit's newest cycle in this run; previously
-active: raised in one of its cycles of this run and no longer active.
+then margin). Active and previously active faults: given per unit from the fault history (active at
+the end of the unit's newest cycle there, and its other codes); without it, latched at the end of the
+unit's newest cycle in this run, and raised in one of its cycles of this run and no longer active.
 """
 
 from __future__ import annotations
@@ -88,8 +89,10 @@ def _worst(config: dict, runs: list[dict]) -> dict | None:
     return None if best is None else best[1]
 
 
-def fleet_table(config: dict, results: list, runs_by_unit: dict[str, list[dict]]) -> list[UnitRow]:
-    """Rows of the units in `results` (LogResults in cycle order), worst first."""
+def fleet_table(config: dict, results: list, runs_by_unit: dict[str, list[dict]],
+                faults_by_unit: dict[str, tuple[list, list]] | None = None) -> list[UnitRow]:
+    """Rows of the units in `results` (LogResults in cycle order), worst first; faults_by_unit:
+    (active, previously active) per unit from the fault history."""
     rows: dict[str, UnitRow] = {}
     raised: dict[str, set] = {}
     for r in results:
@@ -105,7 +108,10 @@ def fleet_table(config: dict, results: list, runs_by_unit: dict[str, list[dict]]
     for unit, row in rows.items():
         runs = runs_by_unit.get(unit, [])
         row.cycles = len(runs)
-        row.previous_faults = sorted(raised.get(unit, set()) - set(row.active_faults))
+        if faults_by_unit is not None and unit in faults_by_unit:
+            row.active_faults, row.previous_faults = (list(x) for x in faults_by_unit[unit])
+        else:
+            row.previous_faults = sorted(raised.get(unit, set()) - set(row.active_faults))
         w = _worst(config, runs)
         if w is not None:
             for k, v in w.items():

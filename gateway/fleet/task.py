@@ -4,7 +4,8 @@
 
 It reads the log, replays its received frames through the same Pipeline `apugw replay` uses (listen
 only: nothing is sent), and returns a plain LogResult: the trend records (/apu/trend, TrendMonitor),
-the fault events (/apu/health raised and cleared), the faults active at the end, counts, the log's
+the fault events (/apu/health raised and cleared), the faults active at the end, the fault history's
+writes of the log (gateway.fleet.history.HistoryRecorder: the client writes them), counts, the log's
 source key (the trend store's, gateway.trend.store.log_source_key) and the worker's peak memory. A log
 that cannot be used (unreadable, damaged anywhere, no frames, no unit) comes back with `failure` set
 to the reason; the task itself never raises for a bad log, so one log cannot stop the others.
@@ -47,6 +48,7 @@ class LogResult:
     trend_records: list = field(default_factory=list)
     fault_events: list = field(default_factory=list)     # {"t", "kind", "fault", "spn", "fmi", "occurrence_count"}
     active_faults: list = field(default_factory=list)    # latched at the end of the log
+    history_calls: list = field(default_factory=list)    # the fault history's writes (gateway.fleet.history)
     frames: int = 0
     vectors: int = 0
     frame_errors: int = 0
@@ -125,7 +127,7 @@ def replay_log(task: LogTask, config_path: str | None = None, dbc_path: str | No
     except Exception as exc:  # a bug or an unforeseen damage: reported with the log, the fleet goes on
         res.failure = f"{type(exc).__name__}: {exc}"
     if res.failure is not None:
-        res.trend_records, res.fault_events, res.active_faults = [], [], []
+        res.trend_records, res.fault_events, res.active_faults, res.history_calls = [], [], [], []
     res.wall_s = time.perf_counter() - wall0
     res.cpu_s = time.process_time() - cpu0
     res.worker_max_rss_mb = _max_rss_mb()
@@ -133,6 +135,7 @@ def replay_log(task: LogTask, config_path: str | None = None, dbc_path: str | No
 
 
 def _replay_into(res: LogResult, task: LogTask, db, cfg) -> None:
+    from gateway.fleet.history import HistoryRecorder
     from gateway.pipeline import CollectingSink, Pipeline
     from gateway.recording.logfiles import read_frames
     from gateway.trend.store import check_unit
@@ -144,7 +147,8 @@ def _replay_into(res: LogResult, task: LogTask, db, cfg) -> None:
             return
     check_unit(res.unit)
     sink = CollectingSink(keep_frames=False, topics={HEALTH_TOPIC})
-    pipe = Pipeline(db, cfg, sink, listen_only=True, ts_source="recorded")
+    recorder = HistoryRecorder()
+    pipe = Pipeline(db, cfg, sink, listen_only=True, ts_source="recorded", history=recorder, unit=res.unit)
     problems: list = []
     for msg in read_frames(task.path, problems):
         if getattr(msg, "is_rx", True) is False:     # the recorded gateway's own output: as apugw replay
@@ -163,4 +167,5 @@ def _replay_into(res: LogResult, task: LogTask, db, cfg) -> None:
     res.trend_records = list(pipe.trend.records)
     res.fault_events = [dict(h["event"], t=h["t"]) for h in sink.records.get(HEALTH_TOPIC, []) if h.get("event")]
     res.active_faults = sorted(pipe.dm1_codes)
+    res.history_calls = recorder.calls
     res.source = source_key(task.path)

@@ -11,6 +11,7 @@ Schema (the unit serial number is a key, never SQL text)::
     codes(unit, fault, spn, fmi, count, active, PRIMARY KEY (unit, fault))   the memory as it stands
     freeze_frames(unit, fault, t, cycle, record JSON, PRIMARY KEY (unit, fault))
     cycles(unit, cycle, start_t, end_t, summary JSON, PRIMARY KEY (unit, cycle))
+    sources(unit, source, first_cycle, PRIMARY KEY (unit, source))   logs written by `apugw fleet`
 
 Every change is one transaction (BEGIN IMMEDIATE ... COMMIT) holding the event and the state it
 changes, so a process killed at any instant leaves the file as it was before or after that change:
@@ -45,7 +46,9 @@ CREATE TABLE IF NOT EXISTS freeze_frames (
     PRIMARY KEY (unit, fault));
 CREATE TABLE IF NOT EXISTS cycles (
     unit TEXT NOT NULL, cycle INTEGER NOT NULL, start_t REAL, end_t REAL, summary TEXT NOT NULL,
-    PRIMARY KEY (unit, cycle))
+    PRIMARY KEY (unit, cycle));
+CREATE TABLE IF NOT EXISTS sources (
+    unit TEXT NOT NULL, source TEXT NOT NULL, first_cycle INTEGER NOT NULL, PRIMARY KEY (unit, source))
 """
 
 
@@ -112,7 +115,18 @@ class FaultHistory:
     def _tx(self) -> "FaultHistory._Tx":
         return FaultHistory._Tx(self.db)
 
+    def use_unit(self, unit: str) -> None:
+        """The unit the next reads and writes are of: one writer (one lock) serving many units, as
+        `apugw fleet`'s client does."""
+        from gateway.trend.store import check_unit
+        self.unit = check_unit(unit)
+
     # -- writing ------------------------------------------------------------------------------
+    def add_source(self, source: str, first_cycle: int) -> None:
+        """Remember that the log `source` (the trend store's key of it) is in the history from first_cycle on."""
+        with self._tx() as db:
+            db.execute("INSERT OR IGNORE INTO sources VALUES (?, ?, ?)", (self.unit, source, int(first_cycle)))
+
     def next_cycle(self) -> int:
         row = self.db.execute("SELECT MAX(cycle) FROM events WHERE unit = ?", (self.unit,)).fetchone()
         row2 = self.db.execute("SELECT MAX(cycle) FROM cycles WHERE unit = ?", (self.unit,)).fetchone()
@@ -171,6 +185,11 @@ class FaultHistory:
     def cycles(self) -> list[dict]:
         return [dict(json.loads(r[1]), cycle=r[0]) for r in self.db.execute(
             "SELECT cycle, summary FROM cycles WHERE unit = ? ORDER BY cycle", (self.unit,))]
+
+    def has_source(self, source: str) -> bool:
+        """Whether the log `source` was written into this unit's history (by add_source)."""
+        return self.db.execute("SELECT 1 FROM sources WHERE unit = ? AND source = ?",
+                               (self.unit, source)).fetchone() is not None
 
     def integrity_ok(self) -> bool:
         return self.db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
