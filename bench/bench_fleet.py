@@ -4,9 +4,9 @@
     python bench/run.py --only fleet [--quick]
 
 The logs: simulated 60-s cycles (bench ECU, .mcap) of three units, written once to a temporary folder.
-Figures (logs/s = logs replayed, trended and written to a fresh trend store per second):
+Figures (logs/s = logs replayed, trended and written to a fresh trend store and fault history per second):
 
-- serial_replay_logs_per_s: `apugw replay LOG --unit SN --store S` run in this process, log after log
+- serial_replay_logs_per_s: `apugw replay LOG --unit SN --store S --history H` run in this process, log after log
   (the command's own work; no interpreter start per log).
 - fleet_logs_per_s_1w / _2w: run_fleet on a LocalCluster of 1 / 2 single-threaded worker processes,
   from the first submit to the last row written; the cluster is started and its workers have
@@ -47,32 +47,36 @@ def _make_logs(root: Path, n: int) -> list[Path]:
     return sorted(paths)
 
 
-def _serial(logs: list[Path], store: Path) -> tuple[float, float]:
+def _serial(logs: list[Path], store: Path, history: Path) -> tuple[float, float]:
     """(wall s, CPU s of this process)."""
     from gateway.cli import main
     t0, c0 = time.perf_counter(), time.process_time()
     for p in logs:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            assert main(["replay", str(p), "--unit", p.parent.name, "--store", str(store)]) == 0
+            assert main(["replay", str(p), "--unit", p.parent.name, "--store", str(store),
+                         "--history", str(history)]) == 0
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def _fleet(logs: list[Path], store: Path, workers: int) -> tuple:
+def _fleet(logs: list[Path], store: Path, history: Path, workers: int) -> tuple:
     """(cluster start s, run s, worker peak RSS MB before any task, and after all, CPU s of the tasks)."""
     from gateway.contract import default_dbc_path
+    from gateway.faults import FaultCatalogue
     from gateway.fleet.client import make_tasks, run_fleet
+    from gateway.fleet.history import FleetFaultHistory
     from gateway.fleet.engine import dask_client
     from gateway.fleet.task import _max_rss_mb, load_worker_inputs
     from gateway.trend.store import TrendStore
     dbc = str(default_dbc_path())
     tasks = make_tasks(logs, "dir")
     t0 = time.perf_counter()
-    with dask_client(workers=workers) as client, TrendStore(store) as st:
+    order = tuple(e.name for e in FaultCatalogue.default())
+    with dask_client(workers=workers) as client, TrendStore(store) as st, FleetFaultHistory(history, order) as fh:
         client.wait_for_workers(workers)
         idle = max(client.run(_max_rss_mb).values())
         client.run(lambda: bool(load_worker_inputs(None, dbc)))       # the imports and the DBC, once
         t1 = time.perf_counter()
-        run = run_fleet(client, tasks, st, dbc_path=dbc)
+        run = run_fleet(client, tasks, st, dbc_path=dbc, fault_history=fh)
         t2 = time.perf_counter()
     assert not run.failures, [r.failure for r in run.failures]
     return (t1 - t0, t2 - t1, idle, max(r.worker_max_rss_mb for r in run.results),
@@ -85,9 +89,9 @@ def run(quick: bool = False) -> list[Figure]:
         root = Path(tmp)
         logs = _make_logs(root / "logs", n)
         load = os.getloadavg()[0]
-        serial_s, serial_cpu = _serial(logs, root / "serial.sqlite")
-        start1, run1, idle1, rss1, cpu1 = _fleet(logs, root / "fleet1.sqlite", 1)
-        start2, run2, idle2, rss2, cpu2 = _fleet(logs, root / "fleet2.sqlite", 2)
+        serial_s, serial_cpu = _serial(logs, root / "serial.sqlite", root / "serial-faults.sqlite")
+        start1, run1, idle1, rss1, cpu1 = _fleet(logs, root / "fleet1.sqlite", root / "faults1.sqlite", 1)
+        start2, run2, idle2, rss2, cpu2 = _fleet(logs, root / "fleet2.sqlite", root / "faults2.sqlite", 2)
         load = max(load, os.getloadavg()[0])
     serial = n / serial_s
     w1, w2 = n / run1, n / run2

@@ -198,8 +198,9 @@ def test_fleet_on_a_scheduler_and_worker_processes(fleet, scheduler_and_worker, 
     recorded = tmp_path / "recorded.mcap"
     serial = tmp_path / "serial-meta.sqlite"
     assert _quiet(["replay", str(fleet["good"][0]), "--log", str(recorded), "--unit", "SN77",
-                   "--store", str(tmp_path / "scratch.sqlite")])[0] == 0
-    assert _quiet(["replay", str(recorded), "--unit", "SN77", "--store", str(serial)])[0] == 0
+                   "--store", str(tmp_path / "scratch.sqlite"), "--history", str(tmp_path / "scratch-f.sqlite")])[0] == 0
+    assert _quiet(["replay", str(recorded), "--unit", "SN77", "--store", str(serial),
+                   "--history", str(tmp_path / "serial-f.sqlite")])[0] == 0
     meta_store = tmp_path / "meta.sqlite"
     rc, out = _quiet(["fleet", str(recorded), str(fleet["good"][1]), "--unit-from", "meta", "--store",
                       str(meta_store), "--history", str(tmp_path / "meta-faults.sqlite"),
