@@ -160,3 +160,28 @@ def test_forecast_refuses_a_type_file_without_limits(type_file, tmp_path, capsys
     tune.write_text("[trend.forecast]\nhorizon_cycles = 300.0\n")
     assert apugw(["trend", "show", "--unit", "SN1", "--store", str(store), "--config", str(tune)]) == 0
     assert math.isfinite(load_config(tune)["trend"]["forecast"]["horizon_cycles"])
+
+
+@pytest.mark.slow
+def test_in_run_forecast_takes_the_type_files_limits(type_file, tmp_path, capsys):
+    """apugw replay (its trend monitor forecasts while a fault is active) refuses a type file without
+    limits, as `trend show` does, and forecasts against the type file's own limits when it has them."""
+    from gateway.recording.reader import iter_json
+    log = tmp_path / "egt.mcap"
+    assert apugw(["sim", "--duration", "120", "--seed", "3", "--fault", "egt_overtemp", "--onset", "40",
+                  "--magnitude", "80", "--ramp", "10", "-o", str(log)]) == 0
+    capsys.readouterr()
+    assert apugw(["replay", str(log), "--config", str(type_file)]) == 2
+    err = capsys.readouterr().err
+    assert str(type_file) in err and "trend.limits.egt_running_limit_k" in err
+    limits = ("egt_start_limit_k = 1200.0\nstart_time_limit_s = 50.0\noil_pressure_min_kpa = 200.0\n"
+              "vibration_max_mm_s = 6.0\n")
+    egt = {}
+    for running in (1000.0, 1050.0):
+        cfg = tmp_path / f"type_{running:.0f}.toml"
+        cfg.write_text(type_file.read_text() + f"\n[trend.limits]\negt_running_limit_k = {running}\n" + limits)
+        out = tmp_path / f"replayed_{running:.0f}.mcap"
+        assert apugw(["replay", str(log), "--config", str(cfg), "--log", str(out)]) == 0
+        egt[running] = [r["limit"] for r in iter_json(out, "/apu/forecast") if r["parameter"] == "egt_offset"]
+    assert egt[1000.0] and len(egt[1000.0]) == len(egt[1050.0])
+    assert [b - a for a, b in zip(egt[1000.0], egt[1050.0])] == pytest.approx([50.0] * len(egt[1000.0]))

@@ -16,11 +16,16 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="TOML configuration overriding the defaults (see gateway/data/*.toml)")
 
 
-def load_inputs(args):
-    """(db, dbc_path, config): checked before anything touches a bus or a file."""
+def load_inputs(args, forecast: bool = False):
+    """(db, dbc_path, config): checked before anything touches a bus or a file. forecast: the command
+    forecasts cycles to the limits (the pipeline's trend monitor, the fleet table), so a type file
+    given as --config must hold the type's own [trend.limits] (gateway.trend.view.check_type_limits)."""
     dbc_path = Path(args.dbc) if getattr(args, "dbc", None) else default_dbc_path()
     db = load_database(dbc_path)
     cfg = load_config(getattr(args, "config", None))
+    if forecast:
+        from gateway.trend.view import check_type_limits
+        check_type_limits(getattr(args, "config", None))
     return db, dbc_path, cfg
 
 

@@ -67,7 +67,7 @@ examples:
         add_foxglove_arguments(parser, pacing=True)
 
     def run(self, args) -> int:
-        db, dbc_path, cfg = load_inputs(args)
+        db, dbc_path, cfg = load_inputs(args, forecast=True)
         if args.unit:
             check_unit(args.unit)
         src = Path(args.file)

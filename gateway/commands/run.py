@@ -49,7 +49,7 @@ examples:
         add_foxglove_arguments(parser)
 
     def run(self, args) -> int:
-        db, dbc_path, cfg = load_inputs(args)
+        db, dbc_path, cfg = load_inputs(args, forecast=True)
         if args.unit:
             check_unit(args.unit)
         kw = bus_kwargs(args)

@@ -50,7 +50,7 @@ examples:
     def run(self, args) -> int:
         from sim.scenario import Scenario, ScenarioRun
 
-        db, dbc_path, cfg = load_inputs(args)
+        db, dbc_path, cfg = load_inputs(args, forecast=True)
         fault = None if args.fault in (None, "healthy", "none") else args.fault
         try:
             sc = Scenario(duration_s=args.duration, seed=args.seed, fault=fault,
