@@ -56,6 +56,7 @@ def test_correction_recovered_from_records():
                      "bleed_pct": bleed, "egt_margin_k": m, "peak_start_egt_k": 800.0 + 2.0 * (tin - 288.15)})
     c = fit_correction(recs, "egt_margin_k", 45.0, 0.0)
     assert c.fitted == (True, True, True, True) and c.n == 40
+    assert c.kept[:2] == (True, True) and c.kept[3] is False       # the real terms stand out, bleed does not
     for got, want, se in zip(c.coefficients, (-0.8, -13.0, 0.1, 0.0), c.std_errors):
         assert abs(got - want) < 3.5 * se + 1e-9, (c.coefficients, c.std_errors)
     assert c.scatter_schedule > 15.0 and c.scatter_corrected == pytest.approx(3.0, rel=0.3)
@@ -67,6 +68,24 @@ def test_correction_recovered_from_records():
          for r, xi in zip(recs, x)]
     assert abs(np.polyfit([xi[0] for xi in x], y, 1)[0]) < 0.1
     assert fit_correction(recs[:4], "egt_margin_k", 45.0, 0.0).fitted == (False,) * 4    # too few: none
+
+
+def test_correction_without_a_real_dependence_leaves_the_level_alone():
+    """12 healthy cycles whose oil pressure depends on nothing, run at 15-26 kW against a 45 kW reference:
+    a term fitted to noise, applied 20-30 kW outside the cycles' range, would move every corrected
+    reading (by 10-30 kPa at sd 5 kPa); the terms that do not stand out are dropped."""
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        recs = [{"kind": "run", "inlet_temp_k": rng.uniform(240, 315), "ambient_pressure_kpa": rng.uniform(62, 103),
+                 "load_kw": rng.uniform(15, 26), "bleed_pct": 0.0, "oil_pressure_ref_kpa": 300.0 + rng.normal(0, 5.0)}
+                for _ in range(12)]
+        c = fit_correction(recs, "oil_pressure_ref_kpa", 45.0, 0.0)
+        x = [corr.regressors(r, 45.0, 0.0) for r in recs]
+        level = np.mean([corr.correct({"oil_pressure_ref_kpa": r["oil_pressure_ref_kpa"]}, xi,
+                                      {"oil_pressure_ref_kpa": list(c.coefficients)})["oil_pressure_ref_kpa"]
+                         for r, xi in zip(recs, x)])
+        assert abs(level - 300.0) < 6.0, (seed, level, c.coefficients, c.std_errors)
+        assert all(abs(v) >= 3.0 * e for v, e, k in zip(c.coefficients, c.std_errors, c.kept) if k)
 
 
 def _logs(d, seeds, per_unit):

@@ -17,7 +17,13 @@ ambient and load corrections of every trended parameter (the `[trend]` part of a
 
    (start parameters: T_in and h_p only; a regressor with no spread over the cycles is left out, its c
    0; fewer than 2 (k + 1) cycles for k regressors: the load and bleed terms are left out, fewer than 6:
-   no correction). Cov(c) = s^2 (X^T X)^-1, s^2 = sum e^2 / (n - k - 1).
+   no correction). Cov(c) = s^2 (X^T X)^-1, s^2 = sum e^2 / (n - k - 1). A coefficient is kept only
+   where it stands out: the least significant term with |c| < SIGNIFICANCE * se(c) is dropped and the
+   rest refitted, until every term left stands out. The correction is applied at the reference point
+   (x = 0), usually outside the cycles' own range (a short cycle's steady running averages 15-25 kW
+   against a 45 kW reference): a coefficient that is noise (12 units' offsets by chance correlated
+   with their loads) times that lever arm is a bias of the corrected level (seen on apu36's oil
+   pressure: c = 0.71 +- 0.37 kPa/kW made every corrected reading ~18 kPa high).
 
 Scatter of a parameter: the standard deviation over the healthy cycles (ddof 1) of its value with the
 configuration it was given, with the fitted schedule, and corrected (y - c . x; in-sample).
@@ -41,6 +47,7 @@ FUEL_KEYS = ("fuel_drag_kgh", "fuel_bleed_kgh", "fuel_const_kgh", "fuel_per_kw")
 UNITS = {"egt_margin_k": "K", "oil_pressure_ref_kpa": "kPa", "vibration_100_mm_s": "mm/s",
          "fuel_flow_ref_kgh": "kg/h", "peak_start_egt_k": "K", "time_to_95_s": "s"}
 MIN_CYCLES = 6
+SIGNIFICANCE = 3.0       # a correction term is kept when |c| >= SIGNIFICANCE se(c)
 
 
 @dataclass(frozen=True)
@@ -64,11 +71,12 @@ class ParameterCorrection:
     key: str
     coefficients: tuple[float, float, float, float]     # per K, per km, per kW, per %
     std_errors: tuple[float, float, float, float]       # 0 where not fitted
-    fitted: tuple[bool, bool, bool, bool]
+    fitted: tuple[bool, bool, bool, bool]               # in the regression
     n: int
     scatter_given: float | None                         # sd with the configuration the logs were given
     scatter_schedule: float                             # sd with the fitted schedule, not corrected
     scatter_corrected: float                            # sd of y - c . x
+    kept: tuple[bool, bool, bool, bool] = (False,) * 4  # fitted and standing out (the others' c is 0)
 
 
 @dataclass
@@ -102,7 +110,10 @@ class TrendCalibration:
             u = UNITS[k]
             given = "-" if c.scatter_given is None else f"{c.scatter_given:.3g}"
             terms = ", ".join(f"{v:+.3g} +- {e:.2g} {u}/{ru}" for v, e, ru, f in
-                              zip(c.coefficients, c.std_errors, corr.REGRESSOR_UNITS, c.fitted) if f) or "none"
+                              zip(c.coefficients, c.std_errors, corr.REGRESSOR_UNITS, c.kept) if f) or "none"
+            dropped = [ru for ru, f, kp in zip(corr.REGRESSOR_UNITS, c.fitted, c.kept) if f and not kp]
+            if dropped:
+                terms += f"; per {', '.join(dropped)}: within {SIGNIFICANCE:g} se of 0, not applied"
             lines.append(f"  {k:22s} {given} -> {c.scatter_schedule:.3g} -> {c.scatter_corrected:.3g} {u}"
                          f"  (n {c.n}; corrections {terms})")
         return lines
@@ -158,8 +169,9 @@ def _finite(v) -> bool:
 
 
 def fit_correction(records: list[dict], key: str, reference_load_kw: float, reference_bleed_pct: float,
-                   given: list[dict] | None = None) -> ParameterCorrection | None:
-    """OLS of `key` on the regressors over healthy run records (module docstring); None: no values."""
+                   given: list[dict] | None = None, significance: float = SIGNIFICANCE) -> ParameterCorrection | None:
+    """OLS of `key` on the regressors over healthy run records, the terms that do not stand out
+    dropped (module docstring); None: no values."""
     rows = [(r[key], corr.regressors(r, reference_load_kw, reference_bleed_pct)) for r in records]
     rows = [(y, x) for y, x in rows if _finite(y) and x is not None]
     if len(rows) < 2:
@@ -173,6 +185,27 @@ def fit_correction(records: list[dict], key: str, reference_load_kw: float, refe
     elif n < 2 * (k_max + 1):
         k_max = 2
     use = [j for j in range(k_max) if np.std(x[:, j]) > 1e-9 * max(1.0, float(np.abs(x[:, j]).max()))]
+    coef, se = _ols(y, x, use)
+    first_se = list(se)
+    kept = list(use)
+    while kept:
+        weak = [j for j in kept if not abs(coef[j]) >= significance * se[j]]
+        if not weak:
+            break
+        kept.remove(min(weak, key=lambda j: abs(coef[j]) / se[j] if se[j] > 0 else 0.0))
+        coef, se = _ols(y, x, kept)
+    se = [se[j] if j in kept else first_se[j] for j in range(4)]
+    corrected = y - x[:, :4] @ np.array(coef)
+    g = [r[key] for r in (given or []) if _finite(r.get(key))]
+    return ParameterCorrection(key, tuple(coef), tuple(se), tuple(j in use for j in range(4)), n,
+                               float(np.std(g, ddof=1)) if len(g) > 1 else None,
+                               float(np.std(y, ddof=1)), float(np.std(corrected, ddof=1)),
+                               tuple(j in kept for j in range(4)))
+
+
+def _ols(y: np.ndarray, x: np.ndarray, use: list[int]) -> tuple[list[float], list[float]]:
+    """(c, se(c)) over the four regressors (0 outside `use`) of y = b0 + sum_use c_j x_j + e."""
+    n = len(y)
     X = np.column_stack([np.ones(n)] + [x[:, j] for j in use])
     b, *_ = np.linalg.lstsq(X, y, rcond=None)
     resid = y - X @ b
@@ -182,11 +215,7 @@ def fit_correction(records: list[dict], key: str, reference_load_kw: float, refe
         cov = s2 * np.linalg.pinv(X.T @ X)
         for i, j in enumerate(use):
             coef[j], se[j] = float(b[i + 1]), float(math.sqrt(max(cov[i + 1, i + 1], 0.0)))
-    corrected = y - x[:, :4] @ np.array(coef)
-    g = [r[key] for r in (given or []) if _finite(r.get(key))]
-    return ParameterCorrection(key, tuple(coef), tuple(se), tuple(j in use for j in range(4)), n,
-                               float(np.std(g, ddof=1)) if len(g) > 1 else None,
-                               float(np.std(y, ddof=1)), float(np.std(corrected, ddof=1)))
+    return coef, se
 
 
 def fit_corrections(records: list[dict], reference_load_kw: float, reference_bleed_pct: float,
