@@ -56,6 +56,7 @@ def test_correction_recovered_from_records():
                      "bleed_pct": bleed, "egt_margin_k": m, "peak_start_egt_k": 800.0 + 2.0 * (tin - 288.15)})
     c = fit_correction(recs, "egt_margin_k", 45.0, 0.0)
     assert c.fitted == (True, True, True, True) and c.n == 40
+    assert c.kept[:2] == (True, True) and c.kept[3] is False       # the real terms stand out, bleed does not
     for got, want, se in zip(c.coefficients, (-0.8, -13.0, 0.1, 0.0), c.std_errors):
         assert abs(got - want) < 3.5 * se + 1e-9, (c.coefficients, c.std_errors)
     assert c.scatter_schedule > 15.0 and c.scatter_corrected == pytest.approx(3.0, rel=0.3)
@@ -67,6 +68,24 @@ def test_correction_recovered_from_records():
          for r, xi in zip(recs, x)]
     assert abs(np.polyfit([xi[0] for xi in x], y, 1)[0]) < 0.1
     assert fit_correction(recs[:4], "egt_margin_k", 45.0, 0.0).fitted == (False,) * 4    # too few: none
+
+
+def test_correction_without_a_real_dependence_leaves_the_level_alone():
+    """12 healthy cycles whose oil pressure depends on nothing, run at 15-26 kW against a 45 kW reference:
+    a term fitted to noise, applied 20-30 kW outside the cycles' range, would move every corrected
+    reading (by 10-30 kPa at sd 5 kPa); the terms that do not stand out are dropped."""
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        recs = [{"kind": "run", "inlet_temp_k": rng.uniform(240, 315), "ambient_pressure_kpa": rng.uniform(62, 103),
+                 "load_kw": rng.uniform(15, 26), "bleed_pct": 0.0, "oil_pressure_ref_kpa": 300.0 + rng.normal(0, 5.0)}
+                for _ in range(12)]
+        c = fit_correction(recs, "oil_pressure_ref_kpa", 45.0, 0.0)
+        x = [corr.regressors(r, 45.0, 0.0) for r in recs]
+        level = np.mean([corr.correct({"oil_pressure_ref_kpa": r["oil_pressure_ref_kpa"]}, xi,
+                                      {"oil_pressure_ref_kpa": list(c.coefficients)})["oil_pressure_ref_kpa"]
+                         for r, xi in zip(recs, x)])
+        assert abs(level - 300.0) < 6.0, (seed, level, c.coefficients, c.std_errors)
+        assert all(abs(v) >= 3.0 * e for v, e, k in zip(c.coefficients, c.std_errors, c.kept) if k)
 
 
 def _logs(d, seeds, per_unit):
@@ -160,3 +179,28 @@ def test_forecast_refuses_a_type_file_without_limits(type_file, tmp_path, capsys
     tune.write_text("[trend.forecast]\nhorizon_cycles = 300.0\n")
     assert apugw(["trend", "show", "--unit", "SN1", "--store", str(store), "--config", str(tune)]) == 0
     assert math.isfinite(load_config(tune)["trend"]["forecast"]["horizon_cycles"])
+
+
+@pytest.mark.slow
+def test_in_run_forecast_takes_the_type_files_limits(type_file, tmp_path, capsys):
+    """apugw replay (its trend monitor forecasts while a fault is active) refuses a type file without
+    limits, as `trend show` does, and forecasts against the type file's own limits when it has them."""
+    from gateway.recording.reader import iter_json
+    log = tmp_path / "egt.mcap"
+    assert apugw(["sim", "--duration", "120", "--seed", "3", "--fault", "egt_overtemp", "--onset", "40",
+                  "--magnitude", "80", "--ramp", "10", "-o", str(log)]) == 0
+    capsys.readouterr()
+    assert apugw(["replay", str(log), "--config", str(type_file)]) == 2
+    err = capsys.readouterr().err
+    assert str(type_file) in err and "trend.limits.egt_running_limit_k" in err
+    limits = ("egt_start_limit_k = 1200.0\nstart_time_limit_s = 50.0\noil_pressure_min_kpa = 200.0\n"
+              "vibration_max_mm_s = 6.0\n")
+    egt = {}
+    for running in (1000.0, 1050.0):
+        cfg = tmp_path / f"type_{running:.0f}.toml"
+        cfg.write_text(type_file.read_text() + f"\n[trend.limits]\negt_running_limit_k = {running}\n" + limits)
+        out = tmp_path / f"replayed_{running:.0f}.mcap"
+        assert apugw(["replay", str(log), "--config", str(cfg), "--log", str(out)]) == 0
+        egt[running] = [r["limit"] for r in iter_json(out, "/apu/forecast") if r["parameter"] == "egt_offset"]
+    assert egt[1000.0] and len(egt[1000.0]) == len(egt[1050.0])
+    assert [b - a for a, b in zip(egt[1000.0], egt[1050.0])] == pytest.approx([50.0] * len(egt[1000.0]))
