@@ -37,8 +37,8 @@ def test_calibrate_writes_a_type_file_that_loads_as_a_config(logs, tmp_path, cap
     cfg = load_config(out)
     assert cfg["reference"]["sigma_unit"] == t["reference"]["sigma_unit"]
     assert len(cfg["reference"]["start_mean"]) >= 5
-    # the type file is a --config for replay once it holds the type's limits (its forecast needs them)
-    assert main(["replay", logs[0], "--config", str(out)]) == 2
+    # the type file is a --config for replay; without the type's limits its forecast is off, and said
+    assert main(["replay", logs[0], "--config", str(out)]) == 0
     assert "trend.limits" in capsys.readouterr().err
     out.write_text(out.read_text() + "\n[trend.limits]\negt_running_limit_k = 948.15\negt_start_limit_k = 1173.15\n"
                    "start_time_limit_s = 60.0\noil_pressure_min_kpa = 250.0\nvibration_max_mm_s = 5.0\n")

@@ -183,16 +183,19 @@ def test_forecast_refuses_a_type_file_without_limits(type_file, tmp_path, capsys
 
 @pytest.mark.slow
 def test_in_run_forecast_takes_the_type_files_limits(type_file, tmp_path, capsys):
-    """apugw replay (its trend monitor forecasts while a fault is active) refuses a type file without
-    limits, as `trend show` does, and forecasts against the type file's own limits when it has them."""
+    """apugw replay with a type file without limits diagnoses but forecasts nothing (said, not a silent
+    default: `trend show` refuses it), and forecasts against the type file's own limits when it has them."""
     from gateway.recording.reader import iter_json
     log = tmp_path / "egt.mcap"
     assert apugw(["sim", "--duration", "120", "--seed", "3", "--fault", "egt_overtemp", "--onset", "40",
                   "--magnitude", "80", "--ramp", "10", "-o", str(log)]) == 0
     capsys.readouterr()
-    assert apugw(["replay", str(log), "--config", str(type_file)]) == 2
+    bare = tmp_path / "replayed_bare.mcap"
+    assert apugw(["replay", str(log), "--config", str(type_file), "--log", str(bare)]) == 0
     err = capsys.readouterr().err
-    assert str(type_file) in err and "trend.limits.egt_running_limit_k" in err
+    assert str(type_file) in err and "trend.limits.egt_running_limit_k" in err and "forecast is off" in err
+    assert list(iter_json(bare, "/apu/forecast")) == []
+    assert any(h["alarms"] for h in iter_json(bare, "/apu/health"))      # the diagnosis went on
     limits = ("egt_start_limit_k = 1200.0\nstart_time_limit_s = 50.0\noil_pressure_min_kpa = 200.0\n"
               "vibration_max_mm_s = 6.0\n")
     egt = {}

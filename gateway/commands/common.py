@@ -16,16 +16,26 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="TOML configuration overriding the defaults (see gateway/data/*.toml)")
 
 
-def load_inputs(args, forecast: bool = False):
+def load_inputs(args, forecast: bool = False, limits_required: bool = False):
     """(db, dbc_path, config): checked before anything touches a bus or a file. forecast: the command
     forecasts cycles to the limits (the pipeline's trend monitor, the fleet table), so a type file
-    given as --config must hold the type's own [trend.limits] (gateway.trend.view.check_type_limits)."""
+    given as --config must hold the type's own [trend.limits] (gateway.trend.view.check_type_limits):
+    without them the in-run forecast is off, said on stderr, and the diagnosis goes on
+    (limits_required: exit 2 instead, for a command whose output is the forecast)."""
     dbc_path = Path(args.dbc) if getattr(args, "dbc", None) else default_dbc_path()
     db = load_database(dbc_path)
     cfg = load_config(getattr(args, "config", None))
     if forecast:
         from gateway.trend.view import check_type_limits
-        check_type_limits(getattr(args, "config", None))
+        try:
+            check_type_limits(getattr(args, "config", None))
+        except UsageError as exc:
+            if limits_required:
+                raise
+            import sys
+            cfg["trend"]["forecast"]["enabled"] = False
+            print(f"apugw {getattr(args, 'command', '')}: warning: {exc}; the in-run forecast is off "
+                  "(the diagnosis is not affected)", file=sys.stderr)
     return db, dbc_path, cfg
 
 

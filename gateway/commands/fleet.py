@@ -89,7 +89,7 @@ examples:
         from gateway.fleet.history import FleetFaultHistory
         from gateway.fleet.engine import check_scheduler_address, check_workers, dask_client, require_dask
         from gateway.trend.store import TrendStore
-        _db, dbc_path, cfg = load_inputs(args, forecast=True)  # bad DBC or config: said now, before any cluster
+        _db, dbc_path, cfg = load_inputs(args, forecast=True, limits_required=True)  # bad DBC or config: said now, before any cluster
         require_dask()
         if args.workers is not None and args.workers < 1:
             raise UsageError(f"--workers {args.workers}: must be at least 1")

@@ -306,7 +306,7 @@ class TrendMonitor:
             if f not in self._active:
                 base = self._baseline_sum / self._baseline_n if self._baseline_n else np.zeros(len(HEALTH_NAMES))
                 self._active[f] = {"since": t, "baseline": base.copy(), "last_text_ttl": None}
-        if not faults or t < self._next_forecast:
+        if not faults or t < self._next_forecast or not self.fc.get("enabled", True):
             return
         self._next_forecast = t + float(self.fc["period_s"])
         for f in faults:
