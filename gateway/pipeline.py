@@ -17,12 +17,9 @@ a frame that cannot be used (unknown id, wrong DLC, failed CRC, remote, error,
 FD where classic is expected, from another node on the gateway's own ids) is
 counted by kind in /gateway/stats and kept in /can/frames.
 
-A sink has `frame(msg, direction, ts_source)`, `add_channel(topic, schema)` and
-`json(topic, t, obj)`; two optional methods let the pipeline do less per step:
-`wants(topic)` (False: the per-step records of that topic are not built at all)
-and `json_text(topic, t, text)` (the per-step records arrive as JSON text, str or
-UTF-8 bytes, made by `gateway.recording.jsontext`: the same record, numbers that
-read back as the same floats).
+The sink is a gateway.sink.Sink (declared as python-can declares can.Listener): `frame`,
+`add_channel`, `json`, `wants` (False: the per-step records of that topic are not built at all)
+and, optionally, `json_text` (the per-step records arrive as ready JSON text).
 """
 
 from __future__ import annotations
@@ -45,6 +42,7 @@ from gateway.faults import dm1 as dm1_codec
 from gateway.maintenance import MaintenanceNode
 from gateway.recording import schemas
 from gateway.recording.jsontext import RecordText
+from gateway.sink import STEP_TOPICS, CollectingSink, Sink, sink_wants
 from gateway.trend.monitor import TrendMonitor
 
 
@@ -58,33 +56,6 @@ EVENTS_SCHEMA = {
                    "text": {"type": "string"}},
     "required": ["t", "kind", "text"],
 }
-
-
-class CollectingSink:
-    """A sink that keeps what it is given in memory (tests, evaluation)."""
-
-    def __init__(self, keep_frames: bool = True, topics: set[str] | None = None):
-        self.frames: list[tuple[can.Message, str]] = []
-        self.records: dict[str, list[dict]] = {}
-        self.schemas: dict[str, dict] = {}
-        self.keep_frames = keep_frames
-        self.topics = topics
-        self.frame_count = 0
-
-    def frame(self, msg: can.Message, direction: str = "rx", ts_source: str = "bus") -> None:
-        self.frame_count += 1
-        if self.keep_frames:
-            self.frames.append((msg, direction))
-
-    def add_channel(self, topic: str, schema: dict) -> None:
-        self.schemas[topic] = schema
-
-    def wants(self, topic: str) -> bool:
-        return self.topics is None or topic in self.topics
-
-    def json(self, topic: str, t: float, obj: dict) -> None:
-        if self.topics is None or topic in self.topics:
-            self.records.setdefault(topic, []).append(obj)
 
 
 @dataclass
@@ -114,14 +85,8 @@ def _num(v) -> float | None:
 
 _NEG_INF = -math.inf
 
-def sink_wants(sink, topic: str) -> bool:
-    """Whether `sink` takes records of `topic` (a sink without `wants` takes everything)."""
-    wants = getattr(sink, "wants", None)
-    return wants is None or bool(wants(topic))
+__all__ = ["STEP_TOPICS", "CollectingSink", "Pipeline", "Sink", "Stats", "sink_wants"]
 
-
-# the records written at every estimator step: built only for a sink that wants them
-STEP_TOPICS = ("/apu/measurement", "/apu/estimate", "/apu/innovation", "/apu/posterior")
 
 
 def _named(names, values) -> dict:
@@ -130,7 +95,7 @@ def _named(names, values) -> dict:
 
 
 class Pipeline:
-    def __init__(self, db, config: dict, sink, *, listen_only: bool = False, ts_source: str = "bus",
+    def __init__(self, db, config: dict, sink: Sink, *, listen_only: bool = False, ts_source: str = "bus",
                  trend: bool = True, unit_history=None, history=None, unit: str | None = None):
         """listen_only: transmit nothing (and encode nothing: the frames would go nowhere).
         unit_history: the unit's healthy cycles (gateway.diagnosis.reference.UnitHistory), None for a new unit.

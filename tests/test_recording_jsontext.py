@@ -124,8 +124,7 @@ def test_text_records_of_a_run_are_the_dict_records_of_the_same_run(monkeypatch,
     by_dict = CollectingSink(keep_frames=False)
     _run(by_dict)
     by_text = TextSink()
-    collect = CollectingSink(keep_frames=False, topics={"/apu/measurement", "/apu/posterior"})
-    _run(TeeSink(by_text, collect))
+    _run(by_text)
     for topic in STEP_TOPICS:
         want = by_dict.records[topic]
         assert len(want) > 400
@@ -134,13 +133,36 @@ def test_text_records_of_a_run_are_the_dict_records_of_the_same_run(monkeypatch,
         else:
             assert by_text.text[topic] == [dumps(d).decode() for d in want]
         assert topic not in by_text.records
-    # a dict sink behind the Tee gets the same dicts, and only of the topics it asked for
-    assert collect.records["/apu/measurement"] == by_dict.records["/apu/measurement"]
-    assert collect.records["/apu/posterior"] == by_dict.records["/apu/posterior"]
-    assert set(collect.records) == {"/apu/measurement", "/apu/posterior"}
     # the rare topics still go as dicts, unchanged
     for topic in ("/apu/health", "/gateway/stats"):
         assert by_text.records[topic] == by_dict.records[topic]
+
+
+def test_a_tee_with_a_dict_sink_hands_dicts_to_all_and_never_parses_text(monkeypatch):
+    """A Tee of a text sink and a sink that wants per-step dicts: the pipeline builds the dicts
+    once and both get them (the text sink through `json`); no record is made as text and parsed
+    back. A Tee of text sinks, or with dict sinks that want no per-step topic, takes text."""
+    import gateway.runtime.sinks as sinks_module
+    monkeypatch.setattr(sinks_module, "_json", None)          # TeeSink must not need json.loads
+    by_dict = CollectingSink(keep_frames=False)
+    _run(by_dict)
+    by_text = TextSink()
+    collect = CollectingSink(keep_frames=False, topics={"/apu/measurement", "/apu/posterior"})
+    tee = TeeSink(by_text, collect)
+    assert getattr(tee, "json_text", None) is None
+    _run(tee)
+    assert by_text.text == {}
+    for topic in STEP_TOPICS:
+        assert by_text.records[topic] == by_dict.records[topic]
+    assert collect.records["/apu/measurement"] == by_dict.records["/apu/measurement"]
+    assert collect.records["/apu/posterior"] == by_dict.records["/apu/posterior"]
+    assert set(collect.records) == {"/apu/measurement", "/apu/posterior"}   # only what it asked for
+    health_only = CollectingSink(keep_frames=False, topics={"/apu/health"})
+    text_tee = TeeSink(TextSink(), health_only, TextSink())
+    assert text_tee.json_text is not None
+    _run(text_tee)
+    assert [json.loads(x) for x in text_tee.sinks[2].text["/apu/posterior"]] == by_dict.records["/apu/posterior"]
+    assert health_only.records == {"/apu/health": by_dict.records["/apu/health"]}
 
 
 class RefusingSink(CollectingSink):

@@ -1,6 +1,6 @@
 """FoxgloveSink: the pipeline's records served live, beside the MCAP log (the shell tees both).
 
-A pipeline sink (gateway.pipeline): `frame`, `add_channel`, `json`, `json_text`, `wants`. Each
+A pipeline sink (gateway.sink.Sink): `frame`, `add_channel`, `json`, `json_text`, `wants`. Each
 topic the pipeline registers becomes a Foxglove channel with the same JSON Schema (its title is
 the schema name, as in the MCAP file); /can/frames and the extra live channels
 (gateway.liveview.channels) are added here. Messages carry log time = the record's frame time
@@ -22,6 +22,7 @@ from gateway.contract import ECU_MESSAGES
 from gateway.liveview import channels as live
 from gateway.recording import schemas
 from gateway.recording.writer import dumps
+from gateway.sink import Sink
 
 _NS = 1_000_000_000
 _MAX_T = (2 ** 64 - 1) / _NS
@@ -32,7 +33,7 @@ def _ns(t) -> int | None:
     return int(t * _NS) if isinstance(t, (int, float)) and 0.0 <= t < _MAX_T else None
 
 
-class FoxgloveSink:
+class FoxgloveSink(Sink):
     """Serves every record it is given on `server` (a LiveViewServer)."""
 
     def __init__(self, server, db):

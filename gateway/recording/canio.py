@@ -42,14 +42,14 @@ class McapCanWriter(SizedMessageWriter):
             opts["chunk_size"] = int(kwargs["chunk_size"])
         self.log = McapLog(file, dbc_path=kwargs.get("dbc"), metadata={"writer": "python-can McapCanWriter"},
                            **opts)
-        self.file = self.log._file
+        self.file = self.log.file
 
     def on_message_received(self, msg: can.Message) -> None:
         self.log.frame(msg, "rx" if msg.is_rx else "tx", "bus")
 
     def file_size(self) -> int:
         try:
-            return self.log._file.tell()
+            return self.log.file.tell()
         except (OSError, ValueError):
             return os.path.getsize(self.log.path) if os.path.exists(self.log.path) else 0
 

@@ -44,6 +44,7 @@ from mcap.writer import CompressionType, Writer
 from gateway import __version__
 from gateway.errors import UsageError
 from gateway.recording import schemas
+from gateway.sink import Sink
 
 FRAMES_TOPIC = "/can/frames"
 PROFILE = "apugw"
@@ -238,8 +239,8 @@ def _install_fast_builder(writer: Writer) -> "_FastChunkBuilder | None":
     return fast
 
 
-class McapLog:
-    """An MCAP recording of a gateway run.  Also a context manager.
+class McapLog(Sink):
+    """An MCAP recording of a gateway run (a gateway.sink.Sink, with `json_text`).  Also a context manager.
 
     Not meant to be used from several threads at once without care: calls are serialised by
     a lock; a close() arriving from a signal handler while a write is in progress on the same
@@ -543,6 +544,11 @@ class McapLog:
     @property
     def failed(self) -> bool:
         return self._failed
+
+    @property
+    def file(self):
+        """The open binary file the log is written to (python-can's writers expose theirs as `file`)."""
+        return self._file
 
     def _after_write(self) -> None:
         if self._close_requested:

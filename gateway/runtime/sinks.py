@@ -1,38 +1,38 @@
 """Sinks the shell hands to the pipeline: tee to several, and a recorder of the diagnosis timeline.
 
-Besides frame/add_channel/json, a sink may have `wants(topic)` and `json_text(topic, t, text)`
-(see gateway.pipeline): the pipeline then builds no per-step record nobody wants, and hands
-ready JSON text to a sink that writes text (the MCAP log) instead of a dict.
+Each is a gateway.sink.Sink. A sink with `json_text` (the MCAP log, the live view, the timeline)
+gets the per-step records as ready JSON text; any other gets them as dicts.
 """
 
 from __future__ import annotations
 
 import json as _json
 
-from gateway.pipeline import sink_wants as _wants
+from gateway.sink import STEP_TOPICS, Sink, sink_wants as _wants
 
 
-class TeeSink:
-    """Pass every call to each of several sinks (e.g. the MCAP log and a timeline recorder)."""
+class TeeSink(Sink):
+    """Pass every call to each of several sinks (e.g. the MCAP log and a timeline recorder).
+
+    The Tee takes ready JSON text (has `json_text`) only when every sink in it that wants a
+    per-step topic takes text too; with one sink that takes dicts among them the pipeline builds
+    dicts for all, and a text sink gets the dict through its `json` (it serialises it once): a
+    record is never made as text and parsed back into a dict for a neighbour.
+    """
 
     def __init__(self, *sinks):
         self.sinks = [s for s in sinks if s is not None]
-        self._text_routes = [(s, getattr(s, "json_text", None)) for s in self.sinks]
-        if any(jt is not None for _s, jt in self._text_routes):
-            self.json_text = self._json_text  # only then: a Tee of dict sinks gets dicts, never text
+        if all(getattr(s, "json_text", None) is not None or not any(_wants(s, t) for t in STEP_TOPICS)
+               for s in self.sinks) and any(getattr(s, "json_text", None) is not None for s in self.sinks):
+            self._text_sinks = [s for s in self.sinks if getattr(s, "json_text", None) is not None]
+            self.json_text = self._json_text
 
     def wants(self, topic):
         return any(_wants(s, topic) for s in self.sinks)
 
     def _json_text(self, topic, t, text):
-        obj = None
-        for s, jt in self._text_routes:
-            if jt is not None:
-                jt(topic, t, text)
-            elif _wants(s, topic):
-                if obj is None:
-                    obj = _json.loads(text)  # the same dict the pipeline would have built
-                s.json(topic, t, obj)
+        for s in self._text_sinks:
+            s.json_text(topic, t, text)
 
     def frame(self, msg, direction="rx", ts_source="bus"):
         for s in self.sinks:
@@ -47,7 +47,7 @@ class TeeSink:
             s.json(topic, t, obj)
 
 
-class NullSink:
+class NullSink(Sink):
     """Keeps nothing (a run without a log file)."""
 
     def wants(self, topic):
@@ -63,7 +63,7 @@ class NullSink:
         pass
 
 
-class TimelineSink:
+class TimelineSink(Sink):
     """Keeps the diagnosis timeline: fault-code events from /apu/health and gateway events."""
 
     TOPICS = ("/apu/health", "/gateway/events", "/apu/posterior")
