@@ -18,6 +18,7 @@ from gateway.pipeline import STEP_TOPICS, CollectingSink, Pipeline, _named
 from gateway.recording.jsontext import HAVE_ORJSON, RecordText
 from gateway.recording.writer import dumps
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
+from gateway.stages import StepRecorder
 from sim.scenario import Scenario, run_scenario
 
 DB = load_database()
@@ -118,8 +119,8 @@ def _run(sink) -> Pipeline:
 
 @pytest.mark.parametrize("fast", [False, True] if HAVE_ORJSON else [False])
 def test_text_records_of_a_run_are_the_dict_records_of_the_same_run(monkeypatch, fast):
-    import gateway.pipeline as pipeline_module
-    monkeypatch.setattr(pipeline_module, "RecordText",
+    import gateway.stages.steps as steps_module
+    monkeypatch.setattr(steps_module, "RecordText",
                         lambda *a: RecordText(*a, fast=fast))
     by_dict = CollectingSink(keep_frames=False)
     _run(by_dict)
@@ -180,7 +181,7 @@ def test_records_nobody_wants_are_not_built_and_decisions_do_not_change(monkeypa
     full = CollectingSink(keep_frames=False)
     _run(full)
     built = []
-    monkeypatch.setattr(Pipeline, "_measurement_record", lambda self, m: built.append(m) or {})
+    monkeypatch.setattr(StepRecorder, "_measurement_record", lambda self, m: built.append(m) or {})
     refusing = RefusingSink()
     _run(refusing)
     assert built == []
