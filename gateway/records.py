@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import numpy as np
 
 from gateway.contract import INPUT_NAMES, MEASURED_NAMES, MODES
@@ -31,7 +32,7 @@ def all_finite(values: list) -> bool:
     """Every value finite, by one sum (NaN or infinite when one is; a sum of finite values that
     overflows says False too: callers then take their per-value path, which decides right)."""
     total = sum(values)
-    return total - total == 0.0
+    return math.isfinite(total)
 
 
 class MeasurementVector:
@@ -112,7 +113,7 @@ class MeasurementVector:
             return
         i = 0
         for v in u:
-            if v - v == 0.0 and u_valid[i]:           # finite (inf - inf and NaN - NaN are NaN) and valid
+            if math.isfinite(v) and u_valid[i]:
                 held[i] = v
             i += 1
 

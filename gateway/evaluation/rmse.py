@@ -116,7 +116,7 @@ class Table1Series:
         t = step.t
         for i, add_t, add_v in self._est_appends:
             v = x[i]
-            if v - v == 0.0:                               # finite (NaN - NaN and inf - inf are NaN)
+            if math.isfinite(v):
                 add_t(t)
                 add_v(v)
 

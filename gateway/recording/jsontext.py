@@ -24,6 +24,7 @@ Every formatter takes plain Python values (``ndarray.tolist()``), never numpy sc
 
 from __future__ import annotations
 
+import math
 import json
 from typing import Iterable, Sequence
 
@@ -60,14 +61,14 @@ def _object(names: Iterable[str], ph: str) -> str:
 
 def finite_or_null(values: Sequence[float]) -> list:
     """`values` with every non-finite float (and None) replaced by NULL."""
-    return [v if v is not None and v - v == 0.0 else NULL for v in values]
+    return [v if v is not None and math.isfinite(v) else NULL for v in values]
 
 
 def _all_finite(values: Sequence[float]) -> bool:
     """True when every value is a finite float (one sum: NaN or an infinity makes it non-finite;
     an overflow to infinity only sends a finite list down the slower, equally correct path)."""
     s = sum(values)
-    return s - s == 0.0
+    return math.isfinite(s)
 
 
 def _dumps_fast(obj: dict) -> bytes:
@@ -139,14 +140,14 @@ class RecordText:
             d["mode_name"] = self._mode_names[k] if mode != "null" else None
             d.update(aux)
             return _dumps_fast(d)
-        vals = [t if t - t == 0.0 else NULL]
+        vals = [t if math.isfinite(t) else NULL]
         for v, ok in zip(y, valid):
-            vals.append(v if ok and v - v == 0.0 else NULL)
+            vals.append(v if ok and math.isfinite(v) else NULL)
         for v, ok in zip(u, u_valid):
-            vals.append(v if ok and v - v == 0.0 else NULL)
+            vals.append(v if ok and math.isfinite(v) else NULL)
         vals.append(mode)
         for v in aux.values():
-            vals.append(NULL if v is None or v - v != 0.0 else v)
+            vals.append(NULL if v is None or not math.isfinite(v) else v)
         return self._meas % tuple(vals)
 
     def estimate(self, t: float, state: list, std: list) -> str | bytes:
@@ -175,7 +176,7 @@ class RecordText:
         vals = [t, *innovation, *normalized, nis]
         if not _all_finite(vals[:-1]):
             vals = finite_or_null(vals[:-1]) + [nis]
-        if nis is None or nis - nis != 0.0:
+        if nis is None or not math.isfinite(nis):
             vals[-1] = NULL
         vals.append(dof)
         vals.append(g[1])

@@ -360,7 +360,7 @@ class McapLog(Sink):
                 self.log_errors += 1
             return
         t = msg.timestamp
-        if t - t != 0.0 or not 0.0 <= t < _MAX_T:  # NaN, infinity, or outside MCAP's unsigned ns
+        if not 0.0 <= t < _MAX_T:  # NaN (no comparison holds), infinities, or outside MCAP's unsigned ns
             t = time.time()
             ts_source = "host"
         data = msg.data
@@ -466,7 +466,7 @@ class McapLog(Sink):
         self._write(cid, t, text if type(text) is bytes else text.encode())
 
     def _write(self, cid: int, t: float, payload: bytes) -> None:
-        if t - t != 0.0 or not 0.0 <= t < _MAX_T:
+        if not 0.0 <= t < _MAX_T:  # NaN, infinities, or outside MCAP's unsigned ns
             t = time.time()
         ns = int(t * _NS)
         with self._guard():
