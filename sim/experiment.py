@@ -104,6 +104,8 @@ class ScoreTracker:
         self.detected_t = None
         self.isolated = None
         self.first_cross_isolated = None
+        self.coded = None              # the first fault code raised at/after onset, and when
+        self.coded_t = None
         self.alarms = 0
         self.fired = False
         self._above = False
@@ -128,9 +130,16 @@ class ScoreTracker:
         elif self.beta is None or score < self.clear:
             self._above = False
 
+    def code(self, t: float, fault: str) -> None:
+        """A fault code the gateway raised at t (its DM1 entry): the first one at/after onset names the
+        fault, as a maintenance shop reads it; the score's crossing only says that there is one."""
+        if self.coded is None and (self.onset is None or t >= self.onset):
+            self.coded, self.coded_t = fault, t
+
     def outcome(self, truth: str, hours: float) -> CycleOutcome:
-        iso = self.isolated if self.isolated is not None else self.first_cross_isolated
+        iso = self.coded or (self.isolated if self.isolated is not None else self.first_cross_isolated)
         return CycleOutcome(truth=truth, score=self.score, detected_t=self.detected_t, isolated=iso,
+                            coded_t=self.coded_t,
                             onset_s=self.onset, alarms=self.alarms, hours=hours, fired=self.fired)
 
 
@@ -212,13 +221,16 @@ def run_cycle(spec: CycleSpec, p: Protocol, cfg: dict, traces: bool = False, his
 
     # (tracker update, the baseline's step, whether that step takes the method's step too)
     stepping = [(trackers[name].update, *_stepper(bl)) for name, bl in baselines.items()]
-    method_update = trackers["method"].update
+    method_update, method_code = trackers["method"].update, trackers["method"].code
 
     def observe(m, step):
         add_step(m, step)
         s, named = _method_score(step)
         t = m.t
         method_update(t, s, named)
+        for e in step.events:
+            if e.kind == "raised":
+                method_code(t, e.fault)
         for update, baseline_step, with_step in stepping:
             out = baseline_step(m, step) if with_step else baseline_step(m)
             named = out.decision              # the fault it names when its own decision fired

@@ -154,3 +154,22 @@ def test_table1_series_takes_truth_records_with_values_missing_as_rmse_table_doe
     got, want = series.table(), rmse_table(meas, est, truth, names=series.names)
     assert repr(got) == repr(want)
     assert math.isfinite(got["egt"]["raw"]) and math.isfinite(got["oil_pressure"]["ekf"])
+
+
+def test_the_fault_named_is_the_first_code_raised_after_onset():
+    """Isolation reads the gateway's fault code (its DM1 entry), as a maintenance shop does; the score's
+    crossing names the fault only when no code was raised. A code before the onset is not the fault's."""
+    from gateway.evaluation.metrics import delays
+    from sim.experiment import ScoreTracker
+    tr = ScoreTracker(0.95, onset_s=10.0)
+    tr.code(5.0, "egt_overtemp")                    # before the onset: a false alarm, not this fault
+    tr.update(11.0, 0.97, "sensor_fault")           # the crossing, MAP sensor_fault
+    tr.code(11.4, "high_vibration")
+    tr.code(13.0, "sensor_fault")                   # later codes do not rename it
+    o = tr.outcome("high_vibration", 0.04)
+    assert (o.detected_t, o.isolated, o.coded_t) == (11.0, "high_vibration", 11.4)
+    assert delays([o], "coded_t")["median"] == pytest.approx(1.4)
+    bare = ScoreTracker(0.95, onset_s=10.0)
+    bare.update(12.0, 0.99, "oil_pressure_drop")
+    o2 = bare.outcome("oil_pressure_drop", 0.04)
+    assert (o2.isolated, o2.coded_t) == ("oil_pressure_drop", None)

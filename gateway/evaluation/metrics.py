@@ -27,7 +27,8 @@ class CycleOutcome:
     truth: str                       # injected fault name, "healthy" if none
     score: float                     # max over the cycle of the method's fault score
     detected_t: float | None = None  # first time the score reached beta (s, cycle time)
-    isolated: str | None = None      # fault named at detection (or by the method's decision)
+    isolated: str | None = None      # fault named: the first code raised at/after onset, else at detection
+    coded_t: float | None = None     # when that code was raised (s, cycle time; None: no code)
     onset_s: float | None = None     # injected onset
     alarms: int = 0                  # separate alarm episodes at beta (false alarms on healthy cycles)
     hours: float = 0.0               # operating time covered by the cycle
@@ -108,9 +109,11 @@ def isolation(outcomes: list[CycleOutcome], beta: float | None, labels: list[str
     return _ratio(right, detected), matrix
 
 
-def delays(outcomes: list[CycleOutcome]) -> dict:
-    d = [o.detected_t - (o.onset_s or 0.0) for o in outcomes
-         if o.truth != "healthy" and o.detected_t is not None]
+def delays(outcomes: list[CycleOutcome], field: str = "detected_t") -> dict:
+    """Median, p95 and count of (field - onset) over the faulty cycles that have it (detected_t: the
+    score's crossing; coded_t: the fault code)."""
+    d = [getattr(o, field) - (o.onset_s or 0.0) for o in outcomes
+         if o.truth != "healthy" and getattr(o, field) is not None]
     if not d:
         return {"median": float("nan"), "p95": float("nan"), "n": 0}
     a = np.asarray(d, float)
@@ -147,6 +150,7 @@ def summarise(outcomes: list[CycleOutcome], beta: float | None, labels: list[str
     out["isolation_accuracy"] = iso
     out["isolation_confusion"] = matrix
     out["detection_delay_s"] = delays(outcomes)
+    out["code_delay_s"] = delays(outcomes, "coded_t")
     out["false_alarms_per_hour"] = false_alarms_per_hour(outcomes)
     return out
 
@@ -161,5 +165,6 @@ def by_group(groups: dict[str, list[CycleOutcome]], beta: float | None, labels: 
         r = rates(confusion(outcomes, beta))
         iso, _ = isolation(outcomes, beta, labels)
         out[name] = {"cycles": len(outcomes), "sensitivity": r["sensitivity"], "isolation_accuracy": iso,
-                     "detection_delay_s_median": delays(outcomes)["median"]}
+                     "detection_delay_s_median": delays(outcomes)["median"],
+                     "code_delay_s_median": delays(outcomes, "coded_t")["median"]}
     return out

@@ -433,6 +433,7 @@ def aggregate(results: list[dict], proto, cfg, wall: float) -> dict:
                          "onset_s": r["labels"].get("onset_s"), "magnitude": r["labels"].get("magnitude"),
                          "score": r["outcomes"]["method"]["score"],
                          "detected_t": r["outcomes"]["method"]["detected_t"],
+                         "coded_t": r["outcomes"]["method"].get("coded_t"),
                          "isolated": r["outcomes"]["method"]["isolated"]} for r in results]
     report["config"] = strip_ranges(cfg)
     report["wall_s"] = wall
@@ -539,7 +540,9 @@ def render_markdown(r: dict) -> str:
         L.append("\n## Detection by onset phase (faulty cycles)\n")
         L.append("Onset phases: poweron = already there when the APU is started; start = begun in the start; "
                  "run = in running and load steps; cooldown = in the cool-down.\n")
-        L.append("| method | " + " | ".join(f"{ph}: cycles / sensitivity / isolation / delay (s)"
+        L.append("Isolation is the fault of the first code the gateway raised after the onset (the score's "
+                 "crossing names it when no code was raised); delay: to the crossing, and to that code.\n")
+        L.append("| method | " + " | ".join(f"{ph}: cycles / sensitivity / isolation / delay, code (s)"
                                             for ph in r["by_onset_phase"]) + " |")
         L.append("|---|" + "---|" * len(r["by_onset_phase"]))
 
@@ -550,8 +553,8 @@ def render_markdown(r: dict) -> str:
                 if not v:
                     cells.append("n/a")
                     continue
-                dm = v["detection_delay_s_median"]
-                dm_s = "n/a" if dm is None or (isinstance(dm, float) and math.isnan(dm)) else f"{dm:.1f}"
+                dm_s = ", ".join("n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
+                                 for x in (v["detection_delay_s_median"], v.get("code_delay_s_median")))
                 cells.append(f"{v['cycles']} / {_pct(v['sensitivity'])} / {_pct(v['isolation_accuracy'])} / {dm_s}")
             return f"| {name} | " + " | ".join(cells) + " |"
 
