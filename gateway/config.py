@@ -24,7 +24,7 @@ _DATA = Path(__file__).resolve().parent / "data"
 
 # Lists whose length is the user's to choose (every other list must have the default's length:
 # its entries are per channel, per state or per hypothesis).
-VARIABLE_LENGTH = {"model.start_curve", "reference.start_mean", "reference.start_sigma", "reference.start_tau_mean",
+VARIABLE_LENGTH = {"model.start_curve", "reference.start_mean", "reference.start_sigma", "reference.start_tau_mean", "reference.start_ambient",
                    "reference.start_tau_sigma"}
 
 

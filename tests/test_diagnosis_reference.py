@@ -234,3 +234,39 @@ def test_start_spread_is_widened_where_the_start_curve_is_steep():
     mean[:, 0] = [0.0, 0.0, 4.0, 4.0]
     shift = _bin_shift(mean)
     assert shift[:, 0].tolist() == [0.0, 2.0, 2.0, 0.0] and not shift[:, 1:].any()
+
+
+def _start_log(i: int, d_tin: float, slope_egt: float, rng) -> "LogSamples":
+    """A synthetic healthy start (speed 0 -> 0.6 n_ref over 30 s) whose egt_offset is 2 + slope d_tin plus
+    noise, at inlet temperature 288.15 + 10 d_tin K; no steady running."""
+    from gateway.calibration.samples import LogSamples
+    n = 1500
+    t = np.linspace(0.0, 30.0, n)
+    c = np.linspace(0.0, 0.6, n)
+    phi = np.zeros((n, 6))
+    phi[:, 0], phi[:, 4] = 1.0, d_tin
+    theta = np.zeros((n, 7))
+    theta[:, 0] = 2.0 + slope_egt * d_tin + rng.normal(0.0, 0.05)
+    return LogSamples(f"log{i}", t, np.ones(n), c, t, phi, theta, np.zeros(n, bool), np.zeros((n, 7)),
+                      np.zeros(n), ())
+
+
+def test_start_reference_follows_the_inlet_temperature_where_starts_do():
+    """fit_start: a start's theta against the logs' ambient per bin; the reference at another inlet
+    temperature is the fitted line there, and the spread is what is left about it (not the ambient's)."""
+    from gateway.calibration.reference_fit import fit_start
+    rng = np.random.default_rng(3)
+    d_tins = np.linspace(-3.5, 3.0, 12)                       # 253 K ... 318 K
+    logs = [_start_log(i, d, -0.6, rng) for i, d in enumerate(d_tins)]
+    fit = fit_start(logs, 0.04, 6.0, axis="speed")
+    assert fit["start_ambient"].shape == (len(fit["start_mean"]), 2, 7)
+    assert np.allclose(fit["start_ambient"][:, 0, 0], -0.6, atol=0.05)       # the dT slope of egt_offset
+    assert not fit["start_ambient"][:, 1, :].any() and not fit["start_ambient"][:, 0, 1:].any()
+    assert np.allclose(fit["start_mean"][:, 0], 2.0, atol=0.05)
+    ref = TypeReference(np.zeros((6, 7)), np.ones(7), np.ones(7), np.ones(7), 0.04, fit["start_mean"],
+                        fit["start_sigma"], 6.0, True, np.zeros((3, 3)), "speed", start_ambient=fit["start_ambient"])
+    mean, spread = ref.start(0.3, (-2.0, 0.0))                # a cold day, 268 K
+    assert mean[0] == pytest.approx(2.0 + 1.2, abs=0.1)
+    assert spread[0] < 0.5                                    # the ambient's 2 units are not in the spread
+    flat = fit_start([_start_log(i, d, 0.0, rng) for i, d in enumerate(d_tins)], 0.04, 6.0, axis="speed")
+    assert not flat["start_ambient"].any()                    # no slope where none stands out

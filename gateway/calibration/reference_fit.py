@@ -18,8 +18,9 @@ d_i of log i is its unit's offset, and::
 The inflation of a spread estimated from n samples: sqrt((n - 1) / chi2_q(n - 1)), the spread then
 under-estimated with probability q at most: q = 0.05 for the spreads between logs (units: a handful of
 logs, and a unit at the edge of the type is one false alarm per cycle), 0.2 for those within logs. Start reference: per bin of the
-start coordinate (reference.StartCoordinate: the start's speed or its time), the mean over logs of each log's bin mean (bins that at least 3 logs and
-three quarters of them reach), and the spread the RMS of each sample's smoothed deviation from that
+start coordinate (reference.StartCoordinate: the start's speed or its time), the logs' bin means against
+their ambient [1, dT, dp] as the steady means are (_between_log: a slope only where |b / se| >= 3; bins
+that at least 3 logs and three quarters of them reach), and the spread the RMS of each sample's smoothed deviation from that
 mean, inflated likewise, and widened by how much the mean moves over one bin there (_bin_shift).
 
 Within-run signature's healthy spread ([classifier] healthy_sigma): per component, the RMS of the
@@ -158,33 +159,37 @@ def fit_start(logs: list[LogSamples], bin_width: float, ema_s: float, quantile: 
     """The start reference on bins of bin_width of the logs' start coordinate (their samples' start_c,
     made by the Diagnoser on the configuration's start_axis)."""
     bin_s = bin_width
-    per_log = []
+    per_log, amb_log = [], []
     for s in logs:
         m = s.starting
         b = np.floor(s.start_c[m] / bin_s).astype(int)
         th = s.theta[m]
         per_log.append({int(k): th[b == k].mean(axis=0) for k in np.unique(b)})
+        amb_log.append(s.phi[m][:, AMBIENT].mean(axis=0) if m.any() else np.zeros(2))
     n = len(logs)
     need = max(3, int(math.ceil(0.75 * n)))
-    bins = []
+    bins, slopes = [], []
     k = 0
     while sum(k in p for p in per_log) >= need:
-        bins.append(np.mean([p[k] for p in per_log if k in p], axis=0))
+        mean_k, slope_k = _start_bin_ambient(per_log, amb_log, k)
+        bins.append(mean_k)
+        slopes.append(slope_k)
         k += 1
     if not bins:
-        return {"start_mean": np.zeros((0, N_SIG)), "start_sigma": np.zeros((0, N_SIG)), "axis": axis}
-    mean = np.array(bins)
-    # each sample's smoothed deviation from the interpolated mean, per bin
+        return {"start_mean": np.zeros((0, N_SIG)), "start_sigma": np.zeros((0, N_SIG)),
+                "start_ambient": np.zeros((0, 2, N_SIG)), "axis": axis, "tau_mean": [], "tau_sigma": []}
+    mean, ambient = np.array(bins), np.array(slopes)
+    # each sample's smoothed deviation from the interpolated mean at its log's ambient, per bin
     from gateway.diagnosis.reference import TypeReference
     probe = TypeReference(np.zeros((N_PHI, N_SIG)), np.ones(N_SIG), np.ones(N_SIG), np.ones(N_SIG), bin_s,
-                          mean, np.ones_like(mean), ema_s, True, np.zeros((3, 3)), axis)
+                          mean, np.ones_like(mean), ema_s, True, np.zeros((3, 3)), axis, start_ambient=ambient)
     dev_by_bin: dict[int, list] = {}
-    for s in logs:
+    for s, amb in zip(logs, amb_log):
         m = s.starting.copy()
         idx = np.flatnonzero(m)
         expected = []
         for i in idx:
-            got = probe.start(float(s.start_c[i]))
+            got = probe.start(float(s.start_c[i]), tuple(amb))
             if got is None:
                 m[i] = False
             else:
@@ -202,7 +207,22 @@ def fit_start(logs: list[LogSamples], bin_width: float, ema_s: float, quantile: 
                       for kk in range(len(mean))])
     sigma = np.sqrt(sigma ** 2 + _bin_shift(mean) ** 2)
     tau_mean, tau_sigma = _start_schedule(logs, bin_s, len(mean), kf) if axis == "speed" else ([], [])
-    return {"start_mean": mean, "start_sigma": sigma, "axis": axis, "tau_mean": tau_mean, "tau_sigma": tau_sigma}
+    return {"start_mean": mean, "start_sigma": sigma, "start_ambient": ambient, "axis": axis,
+            "tau_mean": tau_mean, "tau_sigma": tau_sigma}
+
+
+def _start_bin_ambient(per_log: list[dict], amb_log: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bin k's healthy mean theta and its slopes on the ambient [dT_in / 10, dp_amb / 10]: the logs' bin means
+    against their ambient (_between_log, per component: a slope only where it stands out of the spread
+    between starts). (mean (N_SIG,), slopes (2, N_SIG))."""
+    have = [i for i, p in enumerate(per_log) if k in p]
+    y = np.array([per_log[i][k] for i in have])
+    amb = np.array([amb_log[i] for i in have])
+    mean, slopes = np.zeros(N_SIG), np.zeros((2, N_SIG))
+    for j in range(N_SIG):
+        b, _, _ = _between_log(y[:, j], amb)
+        mean[j], slopes[:, j] = b[0], b[1:]
+    return mean, slopes
 
 
 def _bin_shift(mean: np.ndarray) -> np.ndarray:

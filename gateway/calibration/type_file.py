@@ -24,7 +24,7 @@ import numpy as np
 
 from gateway.calibration import reference_fit as rf
 from gateway.calibration.samples import LogSamples, collect
-from gateway.diagnosis.reference import TypeReference
+from gateway.diagnosis.reference import N_SIG, TypeReference
 from gateway.diagnosis.signature import SIGNATURE_NAMES
 from gateway.errors import UsageError
 
@@ -94,6 +94,7 @@ def _reference_table(steady: dict, start: dict, cfg_ref: dict) -> dict:
             "start_bin_speed": float(cfg_ref["start_bin_speed"]),
             "start_mean": np.round(start["start_mean"], 6).tolist(),
             "start_sigma": np.round(np.maximum(start["start_sigma"], 1e-6), 6).tolist(),
+            "start_ambient": np.round(np.asarray(start["start_ambient"]).reshape(-1, 2 * N_SIG), 6).tolist(),
             "start_tau_mean": np.round(start["tau_mean"], 4).tolist(),
             "start_tau_sigma": np.round(start["tau_sigma"], 4).tolist(),
             "start_late_z": float(cfg_ref["start_late_z"]),

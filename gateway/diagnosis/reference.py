@@ -13,6 +13,9 @@ the delivered fuel flow, SIGNATURE_NAMES order) against a reference from outside
                            fuel and vibration follow: the light-off, the starter's assist, a critical
                            speed; starts that run slower or faster line up)
                   "time"   the time since the start began, s
+                plus, per bin, a slope on the ambient a = [(T_in - 288.15)/10, (p_amb - 101.325)/10]
+                (start_ambient: m_k + a^T A_k; a start's EGT and fuel follow the inlet air from the
+                first crank on, so a cold or a hot day's start is not a fault)
         steady  phi^T C,  phi = [1, L/100, B/100, (T_oil - 60)/10, (T_in - 288.15)/10, (p_amb - 101.325)/10]
                 (generator load L kW, bleed B %, oil temperature degC), outside operating-point holds
     delta_unit            the unit's own offset, from its healthy cycles (UnitHistory; 0 for a new unit),
@@ -115,6 +118,13 @@ class TypeReference:
     start_tau_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (n_bins,) when healthy starts reach a bin
     start_tau_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n_bins,) its spread, s
     start_late_z: float = 4.0
+    # (n_bins, 2, N_SIG) the start's theta per unit of [dT_in / 10, dp_amb / 10] per bin (zeros: none): a
+    # start's EGT and fuel follow the inlet temperature and the air density from the first crank on
+    start_ambient: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, N_SIG)))
+
+    def __post_init__(self) -> None:
+        if len(self.start_ambient) == 0:          # no ambient terms: zeros for every bin
+            object.__setattr__(self, "start_ambient", np.zeros((len(self.start_mean), 2, N_SIG)))
 
     @classmethod
     def from_config(cls, rc: dict) -> "TypeReference":
@@ -129,11 +139,16 @@ class TypeReference:
             from gateway.errors import UsageError
             raise UsageError(f"reference.start_axis = {axis!r}: use one of {', '.join(START_AXES)}")
         width = float(rc["start_bin_speed"] if axis == "speed" else rc["start_bin_s"])
+        start_ambient = np.asarray(rc.get("start_ambient", []), float).reshape(-1, 2, N_SIG)
+        if len(start_ambient) and len(start_ambient) != len(start_mean):
+            from gateway.errors import UsageError
+            raise UsageError(f"[reference] start_ambient has {len(start_ambient)} bins, start_mean {len(start_mean)}")
         return cls(coef, np.asarray(rc["sigma_unit"], float), np.asarray(rc["sigma_within"], float),
                    np.asarray(rc["sigma_cycle"], float), width, start_mean, start_sigma,
                    float(rc["ema_s"]), bool(rc["calibrated"]), np.asarray(rc["ambient_leverage"], float).reshape(3, 3),
                    axis, np.asarray(rc.get("start_tau_mean", []), float),
-                   np.asarray(rc.get("start_tau_sigma", []), float), float(rc.get("start_late_z", 4.0)))
+                   np.asarray(rc.get("start_tau_sigma", []), float), float(rc.get("start_late_z", 4.0)),
+                   start_ambient)
 
     def leverage(self, phi: list[float]) -> float:
         """x^T (X^T X)^-1 x, x = [1, dT/10, dp/10]: how far this ambient is from the calibration logs'."""
@@ -152,19 +167,27 @@ class TypeReference:
             return False
         return tau > self.start_tau_mean[k] + self.start_late_z * self.start_tau_sigma[k]
 
-    def start(self, c: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(mean, spread) of a healthy start's theta at the start coordinate c, linear between bin
-        centres; None past the last bin (no healthy start was still starting there)."""
+    def start_means(self, amb: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+        """(n_bins, N_SIG) a healthy start's mean theta per bin at the ambient amb = (dT_in / 10, dp_amb / 10):
+        m_k + amb^T A_k."""
+        return self.start_mean + np.einsum("j,kjs->ks", np.asarray(amb, float), self.start_ambient)
+
+    def start(self, c: float, amb: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray] | None:
+        """(mean, spread) of a healthy start's theta at the start coordinate c and the ambient amb
+        (start_means), linear between bin centres; None past the last bin (no healthy start was still
+        starting there)."""
         n = len(self.start_mean)
         pos = c / self.start_bin - 0.5
         if n == 0 or c < 0.0 or pos > n - 1:
             return None
         k = min(max(int(math.floor(pos)), 0), n - 1)
+        a = np.asarray(amb, float)
         if pos <= 0.0 or k == n - 1:
-            return self.start_mean[k], self.start_sigma[k]
+            return self.start_mean[k] + a @ self.start_ambient[k], self.start_sigma[k]
         f = pos - k
-        return ((1 - f) * self.start_mean[k] + f * self.start_mean[k + 1],
-                (1 - f) * self.start_sigma[k] + f * self.start_sigma[k + 1])
+        mean = (1 - f) * (self.start_mean[k] + a @ self.start_ambient[k]) + \
+            f * (self.start_mean[k + 1] + a @ self.start_ambient[k + 1])
+        return mean, (1 - f) * self.start_sigma[k] + f * self.start_sigma[k + 1]
 
 
 @dataclass(frozen=True)
@@ -188,7 +211,7 @@ class CycleReference:
         n = len(ref.start_mean)
         if n == 0 or self.start_bin != ref.start_bin or len(self.start_theta) != n:
             return None
-        return np.asarray(self.start_theta, float) - ref.start_mean
+        return np.asarray(self.start_theta, float) - ref.start_means(tuple(self.phi_mean[AMBIENT]))
 
     def as_dict(self) -> dict:
         d = {"theta_mean": list(self.theta_mean), "phi_mean": list(self.phi_mean), "samples": self.samples}
@@ -371,7 +394,8 @@ class AbsoluteTest:
             raw = theta - self.ref.steady(phi)
             expected, sigma2 = self.delta_unit, self._steady_sigma(phi)
         elif mode in START_MODES and start_c >= 0.0 and self.ref.calibrated and not self.ref.late(start_c, u[8]):
-            got = self.ref.start(start_c)                # (u[8]: the time since the start began)
+            amb = ((u[6] - T_STD) / 10.0, (u[7] - P_STD) / 10.0)
+            got = self.ref.start(start_c, amb)           # (u[8]: the time since the start began)
             if got is not None:
                 regime = "start"
                 mean, spread = got
