@@ -270,3 +270,21 @@ def test_start_reference_follows_the_inlet_temperature_where_starts_do():
     assert spread[0] < 0.5                                    # the ambient's 2 units are not in the spread
     flat = fit_start([_start_log(i, d, 0.0, rng) for i, d in enumerate(d_tins)], 0.04, 6.0, axis="speed")
     assert not flat["start_ambient"].any()                    # no slope where none stands out
+
+
+def test_few_logs_keep_no_start_slope_of_noise(monkeypatch):
+    """Six logs whose start EGT scatters bin by bin, independent of the ambient: the start's many bins are
+    tested at the t quantile of their few degrees of freedom, so noise is not fitted as an ambient slope
+    (a fixed |t| >= 3 keeps some, each narrowing its bin's spread to a fit of noise)."""
+    from gateway.calibration import reference_fit as rf
+    rng = np.random.default_rng(11)
+    logs = []
+    for i, d in enumerate(np.linspace(-3.0, 3.0, 6)):
+        s = _start_log(i, d, 0.0, rng)
+        k = np.floor(s.start_c / 0.04).astype(int)
+        s.theta[:, 0] += rng.normal(0.0, 0.3, size=k.max() + 1)[k]
+        logs.append(s)
+    kept = int(np.count_nonzero(rf.fit_start(logs, 0.04, 6.0, axis="speed")["start_ambient"]))
+    monkeypatch.setattr(rf, "start_slope_t", lambda n: 3.0)
+    kept_at_3 = int(np.count_nonzero(rf.fit_start(logs, 0.04, 6.0, axis="speed")["start_ambient"]))
+    assert kept == 0 and kept_at_3 >= 1

@@ -19,7 +19,8 @@ The inflation of a spread estimated from n samples: sqrt((n - 1) / chi2_q(n - 1)
 under-estimated with probability q at most: q = 0.05 for the spreads between logs (units: a handful of
 logs, and a unit at the edge of the type is one false alarm per cycle), 0.2 for those within logs. Start reference: per bin of the
 start coordinate (reference.StartCoordinate: the start's speed or its time), the logs' bin means against
-their ambient [1, dT, dp] as the steady means are (_between_log: a slope only where |b / se| >= 3; bins
+their ambient [1, dT, dp] as the steady means are (_between_log: a slope only where |b / se| reaches the t
+quantile at p = 0.001 of its degrees of freedom, start_slope_t: many bins are tested at once; bins
 that at least 3 logs and three quarters of them reach), and the spread the RMS of each sample's smoothed deviation from that
 mean, inflated likewise, and widened by how much the mean moves over one bin there (_bin_shift).
 
@@ -211,16 +212,27 @@ def fit_start(logs: list[LogSamples], bin_width: float, ema_s: float, quantile: 
             "tau_mean": tau_mean, "tau_sigma": tau_sigma}
 
 
+def start_slope_t(n_logs: int, p_two_sided: float = 0.001) -> float:
+    """The |t| a start bin's ambient slope must reach to be kept: Student's t quantile at p_two_sided for the
+    n_logs - 3 degrees of freedom of the full fit. The start has ~26 bins x 7 components x 2 slopes, so a
+    fixed |t| >= 3 would keep ~20 slopes of pure noise from 6 logs (3 dof: P(|t| > 3) = 6 %), each then
+    narrowing that bin's spread to a fit of noise; at p = 0.001 about one in three runs keeps one."""
+    from scipy.stats import t as student_t
+    dof = n_logs - 3
+    return float(student_t.ppf(1.0 - p_two_sided / 2.0, dof)) if dof >= 1 else math.inf
+
+
 def _start_bin_ambient(per_log: list[dict], amb_log: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
     """Bin k's healthy mean theta and its slopes on the ambient [dT_in / 10, dp_amb / 10]: the logs' bin means
     against their ambient (_between_log, per component: a slope only where it stands out of the spread
-    between starts). (mean (N_SIG,), slopes (2, N_SIG))."""
+    between starts, |t| >= start_slope_t). (mean (N_SIG,), slopes (2, N_SIG))."""
     have = [i for i, p in enumerate(per_log) if k in p]
     y = np.array([per_log[i][k] for i in have])
     amb = np.array([amb_log[i] for i in have])
     mean, slopes = np.zeros(N_SIG), np.zeros((2, N_SIG))
+    t_min = start_slope_t(len(have))
     for j in range(N_SIG):
-        b, _, _ = _between_log(y[:, j], amb)
+        b, _, _ = _between_log(y[:, j], amb, t_min)
         mean[j], slopes[:, j] = b[0], b[1:]
     return mean, slopes
 
