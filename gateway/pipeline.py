@@ -185,7 +185,9 @@ class Pipeline:
                                        "from another node (spoofing or id clash); ignored")
             return self._schedule(self.clock.now)
         vector = self._decode(key, msg, t, time_ok)
-        out = self._step(vector) if vector is not None else []
+        if vector is None:
+            return self._schedule(self.clock.now)
+        out = self._step(vector)
         out.extend(self._schedule(self.clock.now))
         return out
 
