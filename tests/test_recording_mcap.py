@@ -326,10 +326,7 @@ def test_io_error_mid_run_simulated(tmp_path):
     log.close()
 
 
-def test_fast_path_is_active_and_statistics_match(full_log, tmp_path):
-    log = McapLog(tmp_path / "f.mcap")
-    assert log._fast is not None  # the Writer's chunk builder was replaced (else frame() uses add_message)
-    log.close()
+def test_statistics_match_what_was_written(full_log):
     path, written = full_log
     with open(path, "rb") as f:
         s = make_reader(f).get_summary()
@@ -352,8 +349,8 @@ def test_schema_violations_helper(full_log, tmp_path):
 
 
 
-def test_message_indexes_and_statistics_of_the_fast_builder_match_the_chunks(tmp_path):
-    """Each chunk's MessageIndex records (packed by McapLog's chunk builder) point at that chunk's messages,
+def test_message_indexes_and_statistics_of_the_log_match_the_chunks(tmp_path):
+    """Each chunk's MessageIndex records (as the mcap Writer makes them) point at that chunk's messages,
     in order per channel, with their log times; the chunk indexes' time ranges and the statistics agree."""
     from mcap.records import Chunk, ChunkIndex, MessageIndex, Statistics
     from mcap.stream_reader import StreamReader, breakup_chunk

@@ -28,7 +28,6 @@ import json as _json
 import math
 import os
 import shlex
-import struct
 import sys
 import threading
 import time
@@ -37,8 +36,6 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import can
-from mcap._chunk_builder import ChunkBuilder
-from mcap.data_stream import RecordBuilder
 from mcap.writer import CompressionType, Writer
 
 from gateway import __version__
@@ -109,136 +106,6 @@ def dumps(obj: Any) -> bytes:
     return s.encode()
 
 
-_MSG_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode, length, channel id, sequence, log/publish time
-_INDEX_HEAD = struct.Struct("<BQHI")   # MCAP MessageIndex record: opcode, length, channel id, records' length
-_OP_MESSAGE_INDEX = 0x07
-
-
-class _PackedMessageIndex:
-    """A chunk's MessageIndex for one channel, kept flat ([log_time, offset, log_time, offset, ...]) and
-    written with one struct call (mcap's MessageIndex.write makes two calls per entry). Same bytes."""
-
-    __slots__ = ("channel_id", "flat")
-
-    def __init__(self, channel_id: int, flat: list[int]):
-        self.channel_id = channel_id
-        self.flat = flat
-
-    @property
-    def records(self) -> list[tuple[int, int]]:
-        f = self.flat
-        return list(zip(f[0::2], f[1::2]))
-
-    def write(self, stream) -> None:
-        n = len(self.flat)
-        stream.write(_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + 8 * n, self.channel_id, 8 * n))
-        stream.write(struct.pack("<%dQ" % n, *self.flat))
-
-
-class _FastChunkBuilder(ChunkBuilder):
-    """The mcap Writer's chunk builder, with a fast path for messages that are already encoded.
-
-    ``add_raw`` packs a Message record with one struct call into a bytearray and appends its
-    log time and offset to the channel's flat index list; the chunk's time range, the
-    MessageIndex records and the Writer's statistics are worked out once, when the chunk ends
-    (the Writer reads them only after ``end()``). The Writer still finalises, compresses,
-    indexes and summarises the chunks. Same interface as mcap._chunk_builder.ChunkBuilder, so
-    the Writer's own add_message keeps working.
-    """
-
-    def __init__(self, statistics) -> None:
-        super().__init__()
-        self._buf = bytearray()
-        self._stats = statistics
-        self._flat: dict[int, list[int]] = {}       # channel id -> [log_time, offset, ...] of this chunk
-        self._writer_counts: dict[int, int] = {}    # messages the Writer counted itself (add_message)
-
-    @property
-    def count(self) -> int:
-        return len(self._buf)
-
-    def _append_record(self, record) -> None:
-        rb = RecordBuilder()
-        record.write(rb)
-        self._buf += rb.end()
-
-    def add_channel(self, channel) -> None:
-        self._append_record(channel)
-
-    def add_schema(self, schema) -> None:
-        self._append_record(schema)
-
-    def add_message(self, message) -> None:  # the Writer's path (statistics kept by the Writer)
-        cid = message.channel_id
-        flat = self._flat.get(cid)
-        if flat is None:
-            flat = self._flat[cid] = []
-        flat.append(message.log_time)
-        flat.append(len(self._buf))
-        self.num_messages += 1
-        self._writer_counts[cid] = self._writer_counts.get(cid, 0) + 1
-        self._append_record(message)
-
-    def add_raw(self, channel_id: int, log_time: int, data: bytes) -> int:
-        """Append one Message record; returns the chunk's size in bytes."""
-        buf = self._buf
-        flat = self._flat.get(channel_id)
-        if flat is None:
-            flat = self._flat[channel_id] = []
-        flat.append(log_time)
-        flat.append(len(buf))
-        self.num_messages += 1
-        buf += _MSG_HEAD.pack(5, 22 + len(data), channel_id, 0, log_time, log_time)
-        buf += data
-        return len(buf)
-
-    def end(self) -> bytes:
-        flat = self._flat
-        if flat:
-            self.message_start_time = min(min(f[0::2]) for f in flat.values())
-            self.message_end_time = max(max(f[0::2]) for f in flat.values())
-            # first-seen channel order, as mcap's builder keeps it: the index records come out the same
-            self.message_indices = {cid: _PackedMessageIndex(cid, f) for cid, f in flat.items()}
-            st = self._stats
-            wc = self._writer_counts
-            raw = {cid: len(f) // 2 - wc.get(cid, 0) for cid, f in flat.items()}
-            n = sum(raw.values())
-            if n:
-                # (times of Writer-path messages were already in its statistics: min/max again is harmless)
-                if st.message_count == 0:
-                    st.message_start_time, st.message_end_time = self.message_start_time, self.message_end_time
-                else:
-                    st.message_start_time = min(st.message_start_time, self.message_start_time)
-                    st.message_end_time = max(st.message_end_time, self.message_end_time)
-                st.message_count += n
-                for cid, c in raw.items():
-                    if c:
-                        st.channel_message_counts[cid] += c
-        data = bytes(self._buf)
-        self._buf = bytearray()
-        return data
-
-    def reset(self) -> None:
-        self.message_end_time = 0
-        self.message_indices = {}
-        self.message_start_time = 0
-        self._buf = bytearray()
-        self._flat = {}
-        self._writer_counts = {}
-        self.num_messages = 0
-
-
-def _install_fast_builder(writer: Writer) -> "_FastChunkBuilder | None":
-    """Put a _FastChunkBuilder into the Writer (None if this mcap version is laid out differently)."""
-    stats = getattr(writer, "_Writer__statistics", None)
-    old = getattr(writer, "_Writer__chunk_builder", None)
-    if stats is None or not isinstance(old, ChunkBuilder) or old.num_messages or old.count:
-        return None
-    fast = _FastChunkBuilder(stats)
-    writer._Writer__chunk_builder = fast  # type: ignore[attr-defined]
-    return fast
-
-
 class McapLog(Sink):
     """An MCAP recording of a gateway run (a gateway.sink.Sink, with `json_text`).  Also a context manager.
 
@@ -300,8 +167,6 @@ class McapLog(Sink):
             raise UsageError(f"compression {compression!r}: use zstd, lz4 or none")
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
-            self._chunk_size = chunk_size
-            self._fast = _install_fast_builder(self._writer)
             self._writer.start(profile=PROFILE, library=LIBRARY)
             now = time.time_ns()
             if dbc_bytes is not None:
@@ -377,11 +242,7 @@ class McapLog(Sink):
         with self._guard():
             self._busy = True
             try:
-                if self._fast is not None:
-                    if self._fast.add_raw(self._frames_id, ns, payload) > self._chunk_size:
-                        self._flush(ns)
-                else:
-                    self._writer.add_message(self._frames_id, ns, payload, ns)
+                self._writer.add_message(self._frames_id, ns, payload, ns)  # (ends a full chunk itself)
                 self.frames_written += 1
                 last = self._last_flush_ns
                 if last is None:
@@ -472,11 +333,7 @@ class McapLog(Sink):
         with self._guard():
             self._busy = True
             try:
-                if self._fast is not None:
-                    if self._fast.add_raw(cid, ns, payload) > self._chunk_size:
-                        self._flush(ns)
-                else:
-                    self._writer.add_message(cid, ns, payload, ns)
+                self._writer.add_message(cid, ns, payload, ns)
                 self.messages_written += 1
                 last = self._last_flush_ns
                 if last is None:
