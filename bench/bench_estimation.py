@@ -116,7 +116,7 @@ def run(quick: bool = False):
     sp_us = _median_us(scipy_step, sigs[: max(50, n // 10)], 1)
 
     d = Diagnoser(cfg)
-    vecs = [MeasurementVector(t, y, v, u, np.ones(8, bool)) for t, y, v, u in rows]
+    vecs = [MeasurementVector.from_arrays(t, y, v, u, np.ones(8, bool)) for t, y, v, u in rows]
     diag_us = _median_us(d.step, vecs, 1 if quick else 3)
     return [
         Figure("ekf_step_us", ekf_us, "ekf_step_filterpy_us", fp_us, f"{N_STATE} states, 5 channels, ~5% missing"),

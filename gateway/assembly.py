@@ -94,28 +94,21 @@ class Assembler:
         # A value is used while younger than its limit, else NaN; it is valid when used and not NaN
         # (the arrays' y == y). No arrays: the vector makes them if asked.
         (vy, vu, va), (ty, tu, ta), (ly, lu, la) = self.values, self.times, self.limits
-        yl, vl, y_all = self._channels(t, vy, ty, ly, self._min_limit_y)
-        ul, uvl, u_all = self._channels(t, vu, tu, lu, self._min_limit_u)
+        yl, vl = self._channels(t, vy, ty, ly, self._min_limit_y)
+        ul, uvl = self._channels(t, vu, tu, lu, self._min_limit_u)
         aux = {}
         for name, v, tm, lim in zip(AUX_NAMES, va, ta, la):
             aux[name] = v if t - tm <= lim and v == v else None
-        return MeasurementVector.of_lists(t, yl, vl, ul, uvl, aux, y_all, u_all)
+        return MeasurementVector(t, yl, vl, ul, uvl, aux)
 
     @staticmethod
     def _channels(t: float, values: list, times: list, limits: list, min_limit: float) -> tuple:
-        """(values used at t, NaN where stale; valid flags; True when all are, else None: not known).
-        The usual step, every value fresh and finite, is told by the oldest time against the smallest
-        limit (t - tm <= t - min(times): subtraction is monotonic) and all_finite; else a loop (not a
-        comprehension: for 5 to 8 channels a comprehension's own call, in 3.11, costs more than the
-        appends)."""
+        """(values used at t, NaN where stale; valid flags: used and not NaN), as tuples.
+
+        A value is used while t - (its time) <= its limit. The usual step, every value fresh and
+        finite, is told at once by the oldest time against the smallest limit (t - tm <= t - min(times))
+        and all_finite."""
         if t - min(times) <= min_limit and all_finite(values):
-            return list(values), [True] * len(values), True
-        out, ok = [], []
-        for v, tm, lim in zip(values, times, limits):
-            if t - tm <= lim:
-                out.append(v)
-                ok.append(v == v)
-            else:
-                out.append(_NAN)
-                ok.append(False)
-        return out, ok, None
+            return tuple(values), (True,) * len(values)
+        used = [v if t - tm <= lim else _NAN for v, tm, lim in zip(values, times, limits)]
+        return tuple(used), tuple(v == v for v in used)

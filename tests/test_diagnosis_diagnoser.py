@@ -1,5 +1,8 @@
 """The Diagnoser end to end on synthetic measurement vectors from the gateway's own model."""
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 
@@ -46,7 +49,7 @@ def _vectors(n, seed=0, fault=None, onset=30.0, stuck_channel=None, egt_k=30.0):
         if stuck_channel is not None and t > onset:
             frozen = y[stuck_channel] if frozen is None else frozen
             y[stuck_channel] = frozen
-        out.append(MeasurementVector(t, y, np.ones(5, bool), u, np.ones(8, bool)))
+        out.append(MeasurementVector.from_arrays(t, y, np.ones(5, bool), u, np.ones(8, bool)))
     return out
 
 
@@ -102,9 +105,8 @@ def test_stuck_sensor_is_a_sensor_fault_never_an_engine_fault():
 def test_missing_channel_skips_the_update_and_comm_fault_wins():
     d = Diagnoser(load_config())
     vs = _vectors(300, seed=4)
-    for m in vs[100:]:
-        m.valid[1] = False
-        m.y[1] = np.nan
+    vs[100:] = [dataclasses.replace(m, valid=m.valid[:1] + (False,) + m.valid[2:], y=m.y[:1] + (math.nan,) + m.y[2:])
+                for m in vs[100:]]
     steps = [d.step(m) for m in vs]
     assert np.isnan(steps[-1].innovation[1]) and steps[-1].dof == 4
     assert np.isfinite(steps[-1].state).all()
@@ -160,7 +162,7 @@ def _load_step_vectors(n, seed, egt_jump_k):
         x[5] = egt_jump_k * min(max((t - 30.0) / 2.0, 0.0), 1.0)
         x = model.f(x, u(t), 0.02)
         y = np.round(model.h(x) + rng.normal(0, SIG), 2)
-        out.append(MeasurementVector(t, y, np.ones(5, bool), u(t), np.ones(8, bool)))
+        out.append(MeasurementVector.from_arrays(t, y, np.ones(5, bool), u(t), np.ones(8, bool)))
     return out
 
 

@@ -26,7 +26,7 @@ def _run(seed):
             t += 0.02
             x = model.f(x, u, 0.02)
             y = model.h(x) + rng.normal(0, SIG)
-            out.append(MeasurementVector(t, y, np.ones(5, bool), u.copy(), np.ones(8, bool)))
+            out.append(MeasurementVector.from_arrays(t, y, np.ones(5, bool), u, np.ones(8, bool)))
     return out
 
 

@@ -37,7 +37,7 @@ class Step:
 def vector(t: float, mode: str = "LOAD") -> MeasurementVector:
     y = [50400.0, 905.0, 340.0, 96.0, 2.1]
     u = [float(MODES.index(mode)), 50500.0, 50.0, 40.0, 10.0, 0.0, 288.15, 101.3]
-    return MeasurementVector.of_lists(t, y, [True] * 5, u, [True] * len(INPUT_NAMES), {"oil_temp": 80.0})
+    return MeasurementVector(t, tuple(y), (True,) * 5, tuple(u), (True,) * len(INPUT_NAMES), {"oil_temp": 80.0})
 
 
 def raised(t, fault, oc=1):

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gateway.assembly import Assembler
+from gateway.records import MeasurementVector
 from gateway.codec.decode import FastDecoder
 from gateway.codec.e2e import CounterMonitor, crc8h2f, protect
 from gateway.codec.encode import GatewayEncoder
@@ -112,34 +113,53 @@ def test_assembler_steps_on_frame_time_and_marks_stale_channels():
     assert last.valid[0] and last.y[0] == pytest.approx(1008)
     # a late frame (timestamp before the clock) updates values but does not trigger a step
     assert a.add(_decoded("APU_EngineData1", {"RotorSpeed": 5, "EGT": 500, "FuelFlow": 10}, 0.05)) is None
-    # the lists the per-step consumers read hold the arrays' values (NaN where stale, valid False there)
+    # plain values (floats and bools), the arrays only by conversion, with the same values
     for v in vectors:
-        y, valid, u, u_valid = v.lists()
-        np.testing.assert_array_equal(np.array(y), v.y)
-        assert valid == v.valid.tolist() and u_valid == v.u_valid.tolist()
-        np.testing.assert_array_equal(np.array(u), v.u)
-    assert last.lists()[1][2] is False and math.isnan(last.lists()[0][2])
+        assert all(type(x) is float for x in v.y + v.u) and all(type(x) is bool for x in v.valid + v.u_valid)
+        y, valid, u, u_valid = v.arrays()
+        np.testing.assert_array_equal(y, np.array(v.y))
+        assert valid.tolist() == list(v.valid) and u_valid.tolist() == list(v.u_valid)
+        np.testing.assert_array_equal(u, np.array(v.u))
+        again = MeasurementVector.from_arrays(v.t, y, valid, u, u_valid, v.aux)
+        for a, b in zip(again.arrays(), v.arrays()):
+            np.testing.assert_array_equal(a, b)                             # (NaN where NaN)
+        assert (again.valid, again.u_valid, again.aux) == (v.valid, v.u_valid, v.aux)
+    assert last.valid[2] is False and math.isnan(last.y[2])
 
 
-def test_hold_inputs_takes_each_valid_finite_input_and_keeps_the_last_of_the_others():
+def test_held_inputs_takes_each_valid_finite_input_and_keeps_the_last_of_the_others():
     from gateway.records import MeasurementVector
-    y, valid = [1.0] * 5, [True] * 5
-    full = MeasurementVector.of_lists(0.0, y, valid, [float(i) for i in range(8)], [True] * 8, {})
-    gaps = MeasurementVector.of_lists(0.02, y, valid, [10.0, math.nan, 12.0, math.inf, 14.0, -math.inf, 16.0, 17.0],
-                                      [True, True, True, True, True, True, False, True], {})
-    big = MeasurementVector.of_lists(0.04, y, valid, [1e308] * 8, [True] * 8, {})   # the sum overflows
-    for _ in range(2):                        # several stages hold the same vector's inputs, each its own list
-        held = [-1.0] * 9
-        full.hold_inputs(held)
-        assert held == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, -1.0]      # a 9th entry is the holder's own
-        gaps.hold_inputs(held)
-        assert held == [10.0, 1.0, 12.0, 3.0, 14.0, 5.0, 6.0, 17.0, -1.0]  # NaN, inf, invalid: the last kept
-        big.hold_inputs(held)
-        assert held == [1e308] * 8 + [-1.0]
-    arrays = MeasurementVector(0.06, np.ones(5), np.ones(5, bool), np.arange(8.0), np.array([True] * 7 + [False]))
-    held = [-1.0] * 8
-    arrays.hold_inputs(held)
-    assert held == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0]
+    y, valid = (1.0,) * 5, (True,) * 5
+    full = MeasurementVector(0.0, y, valid, tuple(float(i) for i in range(8)), (True,) * 8)
+    gaps = MeasurementVector(0.02, y, valid, (10.0, math.nan, 12.0, math.inf, 14.0, -math.inf, 16.0, 17.0),
+                             (True, True, True, True, True, True, False, True))
+    big = MeasurementVector(0.04, y, valid, (1e308,) * 8, (True,) * 8)   # the sum overflows
+    start = [-1.0] * 9
+    held = full.held_inputs(start)
+    assert held == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, -1.0]          # a 9th entry is the holder's own
+    assert start == [-1.0] * 9                                              # the caller's list is its own
+    held2 = gaps.held_inputs(held)
+    assert held2 == [10.0, 1.0, 12.0, 3.0, 14.0, 5.0, 6.0, 17.0, -1.0]     # NaN, inf, invalid: the last kept
+    assert held == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, -1.0]
+    assert big.held_inputs(held2) == [1e308] * 8 + [-1.0]
+    arrays = MeasurementVector.from_arrays(0.06, np.ones(5), np.ones(5, bool), np.arange(8.0),
+                                           np.array([True] * 7 + [False]))
+    assert arrays.held_inputs([-1.0] * 8) == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0]
+    kept = [-1.0] * 8                          # hold_inputs: the same, into one list the caller passes on
+    arrays.hold_inputs(kept)
+    assert kept == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0]
+
+
+def test_a_vector_is_a_frozen_slotted_record_of_plain_values():
+    import dataclasses
+    from gateway.records import MeasurementVector
+    m = MeasurementVector(1.0, (1.0,) * 5, (True,) * 5, (0.0,) * 8, (True,) * 8, {"oil_temp": 80.0})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        m.t = 2.0
+    with pytest.raises((AttributeError, TypeError)):
+        m.cache = 1                            # slotted: nothing hidden can be stored on it
+    assert not hasattr(m, "__dict__")
+    assert dataclasses.replace(m, t=2.0).t == 2.0 and m.t == 1.0
 
 
 def test_assembler_vector_uses_each_channel_while_younger_than_its_own_limit():
@@ -192,11 +212,13 @@ def test_a_vector_built_from_arrays_gives_the_same_lists():
     from gateway.records import MeasurementVector
     y = np.array([50500.0, np.nan, 420.0, 118.0, 3.0])
     u = np.arange(8, dtype=float)
-    m = MeasurementVector(1.0, y, y == y, u, np.ones(8, int))
+    m = MeasurementVector.from_arrays(1.0, y, y == y, u, np.ones(8, int))
     yl, vl, ul, uvl = m.lists()
-    assert vl == [True, False, True, True, True] and uvl == [True] * 8
-    assert yl[0] == 50500.0 and math.isnan(yl[1]) and ul == u.tolist()
-    assert m.lists() is m.lists()          # made once
+    assert vl == (True, False, True, True, True) and uvl == (True,) * 8
+    assert yl[0] == 50500.0 and math.isnan(yl[1]) and list(ul) == u.tolist()
+    back = m.arrays()
+    np.testing.assert_array_equal(back[0], y) and np.testing.assert_array_equal(back[2], u)
+    assert back[0] is not m.arrays()[0]     # a new array each time: no cache on the record
 
 
 def test_encoder_frames_decode_with_cantools_and_pass_e2e():

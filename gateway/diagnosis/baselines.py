@@ -73,8 +73,7 @@ class ThresholdBaseline:
 
     def step(self, m: MeasurementVector) -> BaselineStep:
         y_in, ok_in, _, _ = m.lists()
-        ul = self._ul
-        m.hold_inputs(ul)
+        ul = self._ul = m.held_inputs(self._ul)
         if ul[0] not in STEADY_MODES:
             self._window.clear()
             return BaselineStep(m.t, 0.0, "healthy")          # fixed limits apply in steady running
@@ -202,8 +201,7 @@ class _HealthyModelFilter:
             return self.ekf
         self._last_m = m
         # 5 channels and 8 inputs: plain Python on lists (numpy's per-call cost dominates here)
-        u = self.u
-        m.hold_inputs(u)
+        u = self.u = m.held_inputs(self.u)
         y, valid_in, _, _ = m.lists()
         if m.y_all_usable():                  # the usual vector: every channel valid and finite
             valid = valid_in

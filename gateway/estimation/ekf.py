@@ -224,8 +224,8 @@ class Ekf:
         J = self.J
         s_diag = self._S_diag.tolist()                # S_ii
         xl = self._xl_pred
-        yl = y if type(y) is list else y.tolist()
-        vl = valid if type(valid) is list else valid.tolist()
+        yl = y.tolist() if isinstance(y, np.ndarray) else list(y)              # plain floats and bools
+        vl = valid.tolist() if isinstance(valid, np.ndarray) else list(valid)
         y_pred = _h(xl)
         if vl == _ALL_VALID and not self._gating:
             # the usual step: every channel valid and none held by the gate, written out for the five
