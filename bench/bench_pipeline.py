@@ -70,6 +70,7 @@ def bench_replay(frames, extra_sink=None, reference: bool = True):
     from gateway.config import load_config
     from gateway.contract import load_database
     from gateway.pipeline import Pipeline
+    from gateway.stages import ShellState
     from gateway.recording import McapLog
     db = load_database()
     cfg = load_config()
@@ -80,11 +81,11 @@ def bench_replay(frames, extra_sink=None, reference: bool = True):
             p = Pipeline(db, cfg, TeeSink(log, extra_sink), ts_source="recorded")
         else:
             p = Pipeline(db, cfg, log, ts_source="recorded")
-        p.log = log
+        shell = ShellState(log=log)
         t0 = time.perf_counter()
         for m in frames:
-            p.on_frame(m)
-        p.finish()
+            p.on_frame(m, shell)
+        p.finish(shell)
         log.close()
         ours = len(frames) / (time.perf_counter() - t0)
         if not reference:
@@ -116,6 +117,7 @@ def bench_live(duration: float, rate: float = 8000.0):
     from gateway.config import load_config
     from gateway.contract import load_database
     from gateway.pipeline import Pipeline
+    from gateway.stages import ShellState
     from gateway.recording import McapLog
     from gateway.recording.reader import iter_frames
     from gateway.runtime.live import StopFlag, run_live
@@ -129,11 +131,11 @@ def bench_live(duration: float, rate: float = 8000.0):
         path = Path(d) / "live.mcap"
         log = McapLog(path)
         p = Pipeline(db, cfg, log, ts_source="bus")
-        p.log = log
         stop = StopFlag()
         gw_bus = can.Bus(interface="virtual", channel=ch)
         tx = can.Bus(interface="virtual", channel=ch)
-        th = threading.Thread(target=run_live, args=(lambda: gw_bus, p, stop), daemon=True)
+        th = threading.Thread(target=run_live, args=(lambda: gw_bus, p, stop), kwargs={"shell": ShellState(log=log)},
+                              daemon=True)
         th.start()
         time.sleep(0.2)
         # ECU traffic at its own rate (~180/s); the rest of the offered rate is unrelated traffic

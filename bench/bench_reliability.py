@@ -113,6 +113,7 @@ def load_gateway(duration_s: float, workdir: Path) -> dict:
     from gateway.config import load_config
     from gateway.contract import load_database
     from gateway.pipeline import Pipeline
+    from gateway.stages import ShellState
     from gateway.recording import McapLog
     from gateway.recording.reader import iter_frames, iter_json
     from gateway.runtime.live import StopFlag, run_live
@@ -122,11 +123,11 @@ def load_gateway(duration_s: float, workdir: Path) -> dict:
     path = workdir / "load.mcap"
     log = McapLog(path, metadata={"command": "bench_reliability load"})
     pipeline = Pipeline(load_database(), load_config(), log, ts_source="bus")
-    pipeline.log = log
     stop = StopFlag()
     res: dict = {}
     gw = threading.Thread(target=lambda: res.setdefault(
-        "live", run_live(lambda: can.Bus(interface="virtual", channel=channel), pipeline, stop, clock=time.time)),
+        "live", run_live(lambda: can.Bus(interface="virtual", channel=channel), pipeline, stop, clock=time.time,
+                         shell=ShellState(log=log))),
         daemon=True)
     gw.start()
     _wait_for_receivers(channel, 1)

@@ -40,7 +40,7 @@ from gateway.faults import dm1 as dm1_codec
 from gateway.maintenance import MaintenanceNode
 from gateway.recording import schemas
 from gateway.sink import STEP_TOPICS, CollectingSink, Sink, sink_wants
-from gateway.stages import CommSupervisor, FrameClock, MessageRates, Stats, StepRecorder, TransmitSchedule
+from gateway.stages import CommSupervisor, FrameClock, MessageRates, ShellState, Stats, StepRecorder, TransmitSchedule
 from gateway.stages.steps import _named  # noqa: F401 (tests compare records with it)
 from gateway.trend.monitor import TrendMonitor
 
@@ -58,6 +58,7 @@ EVENTS_SCHEMA = {
 
 
 _NEG_INF = -math.inf
+_NO_SHELL = ShellState()   # a run without a shell of its own: no log, nothing dropped, no transmit errors
 
 __all__ = ["STEP_TOPICS", "CollectingSink", "Pipeline", "Sink", "Stats", "sink_wants"]
 
@@ -107,7 +108,6 @@ class Pipeline:
         # callables (vector, step) run after each diagnosis step: the evaluation's baselines see
         # exactly the vectors the method sees
         self.observers: list = []
-        self.log = None                # the shell's McapLog, if any: its health shows in stats and heartbeat
         # name -> callable() -> dict of the shell's own counters, added to each /gateway/stats record
         # (the Foxglove live view's serving counts under "foxglove")
         self.stats_sources: dict = {}
@@ -154,16 +154,10 @@ class Pipeline:
         s.add_channel("/gateway/stats", schemas.stats())
         s.add_channel("/gateway/events", EVENTS_SCHEMA)
 
-    @property
-    def log_state(self) -> str:
-        """GW_Heartbeat.LogState, derived from the shell's log: OFF (none), ERROR (failed), OK."""
-        if self.log is None:
-            return "OFF"
-        return "ERROR" if getattr(self.log, "failed", False) else "OK"
-
     # -- the shell calls these ----------------------------------------------------------------
-    def on_frame(self, msg: can.Message) -> list[can.Message]:
-        """One received frame. Returns the frames to transmit (empty when listen-only)."""
+    def on_frame(self, msg: can.Message, shell: ShellState = _NO_SHELL) -> list[can.Message]:
+        """One received frame. Returns the frames to transmit (empty when listen-only).
+        shell: the shell's own health, reported in the heartbeat and stats that fall due."""
         self._sink.frame(msg, "rx", self.ts_source)   # first: nothing that follows can lose it
         st = self.stats
         st.frames_rx += 1
@@ -174,21 +168,21 @@ class Pipeline:
             st.errors[problem] += 1
         if msg.is_error_frame or msg.is_remote_frame:
             st.errors["error_frame" if msg.is_error_frame else "remote_frame"] += 1
-            return self._schedule(self.clock.now)
+            return self._schedule(self.clock.now, shell)
         if msg.is_extended_id and self.maintenance.wants(msg.arbitration_id):
             return self._maintenance_out(t, self.maintenance.on_frame(t, msg.arbitration_id, bytes(msg.data))) \
-                + self._schedule(self.clock.now)
+                + self._schedule(self.clock.now, shell)
         key = (msg.arbitration_id, msg.is_extended_id)
         if key in self.own_ids:
             st.clashes += 1
             self.event(t, "id_clash", f"frame 0x{msg.arbitration_id:X} on one of the gateway's own ids "
                                        "from another node (spoofing or id clash); ignored")
-            return self._schedule(self.clock.now)
+            return self._schedule(self.clock.now, shell)
         vector = self._decode(key, msg, t, time_ok)
         if vector is None:
-            return self._schedule(self.clock.now)
+            return self._schedule(self.clock.now, shell)
         out = self._step(vector)
-        out.extend(self._schedule(self.clock.now))
+        out.extend(self._schedule(self.clock.now, shell))
         return out
 
     def _decode(self, key, msg: can.Message, t: float, time_ok: bool):
@@ -234,10 +228,10 @@ class Pipeline:
         self._wake = -math.inf
         self.rates.restart()
 
-    def tick(self, now: float) -> list[can.Message]:
+    def tick(self, now: float, shell: ShellState = _NO_SHELL) -> list[can.Message]:
         """Time passes with no frame (live): notices a silent ECU and keeps the periodic frames going."""
         now = self.clock.advance(now)
-        return self._maintenance_out(now, self.maintenance.poll(now)) + self._schedule(now)
+        return self._maintenance_out(now, self.maintenance.poll(now)) + self._schedule(now, shell)
 
     def _maintenance_out(self, t: float, frames: list[tuple[int, bytes]]) -> list[can.Message]:
         """The maintenance node's frames to send; DM1 again at once when it reset the alarm latch."""
@@ -326,12 +320,13 @@ class Pipeline:
         return [can.Message(timestamp=t, arbitration_id=fid, is_extended_id=True, data=data, is_rx=False)
                 for fid, data in dm1_codec.dm1_frames(dtcs, lamps)]
 
-    def _heartbeat(self, t: float) -> can.Message:
-        state = "NO_ECU" if not self.comm.ok else ("DEGRADED" if self.log_state == "ERROR" else "RUNNING")
-        return self.encoder.heartbeat(t, state, self.log_state, self.stats.frames_rx, self.stats.error_total(),
+    def _heartbeat(self, t: float, shell: ShellState) -> can.Message:
+        log_state = shell.log_state
+        state = "NO_ECU" if not self.comm.ok else ("DEGRADED" if log_state == "ERROR" else "RUNNING")
+        return self.encoder.heartbeat(t, state, log_state, self.stats.frames_rx, self.stats.error_total(),
                                       self.stats.clashes)
 
-    def _schedule(self, t: float) -> list[can.Message]:
+    def _schedule(self, t: float, shell: ShellState) -> list[can.Message]:
         """Periodic work due at frame time t: the comm supervision, and the periodic frames and stats."""
         if t < self._wake or t == _NEG_INF:  # nothing falls due before the earliest deadline
             return []
@@ -347,11 +342,11 @@ class Pipeline:
             self.recorder.comm_fault(t, self.dm1_codes)
             out = self._send_health(t)
         if t >= self.schedule.earliest:  # (a lower bound: deadlines only move later between the checks)
-            out.extend(self._periodic(t))
+            out.extend(self._periodic(t, shell))
         self._wake = min(comm.next_check, self.schedule.earliest)
         return out
 
-    def _periodic(self, t: float) -> list[can.Message]:
+    def _periodic(self, t: float, shell: ShellState) -> list[can.Message]:
         """The periodic frames and the stats record that are due at t."""
         due, step, out = self.schedule.due, self.last_step, []
         if due("health", t):
@@ -361,31 +356,31 @@ class Pipeline:
         if due("est", t) and step is not None:
             out.extend(self._emit(lambda: self.encoder.estimates(t, dict(zip(step.state_names, step.state.tolist())))))
         if due("heartbeat", t):
-            out.extend(self._emit(lambda: [self._heartbeat(t)]))
+            out.extend(self._emit(lambda: [self._heartbeat(t, shell)]))
         if due("dm1", t):
             out.extend(self._send_dm1(t))
         if due("stats", t):
-            self._log_stats(t)
+            self._log_stats(t, shell)
         self.schedule.settle()
         return out
 
-    def _log_stats(self, t: float) -> None:
-        self.sink.json("/gateway/stats", t, self.stats_record(t, self.rates.since_last(t, self.stats.per_message)))
+    def _log_stats(self, t: float, shell: ShellState) -> None:
+        self.sink.json("/gateway/stats", t,
+                       self.stats_record(t, self.rates.since_last(t, self.stats.per_message), shell))
 
-    def stats_record(self, t: float, rates: dict | None = None) -> dict:
-        """The counters at t, the shell's log errors and its own counters (stats_sources) with them."""
-        if self.log is not None:
-            self.stats.log_errors = int(getattr(self.log, "log_errors", 0))
-        rec = self.stats.record(t, rates)
+    def stats_record(self, t: float, rates: dict | None = None, shell: ShellState = _NO_SHELL) -> dict:
+        """The counters at t, the shell's (its log errors, drops, transmit errors) and the shell's own
+        counters (stats_sources) with them."""
+        rec = self.stats.record(t, rates, shell)
         for name, counts in self.stats_sources.items():
             rec[name] = counts()
         return rec
 
-    def finish(self) -> None:
+    def finish(self, shell: ShellState = _NO_SHELL) -> None:
         """End of a replay or a run: the run's trend record and a final stats record."""
         now = self.clock.now
         if now != -math.inf:
             if self.trend is not None:
                 self.trend.finish(now)
             self.maintenance.finish(now)
-            self.sink.json("/gateway/stats", now, self.stats_record(now))
+            self.sink.json("/gateway/stats", now, self.stats_record(now, None, shell))

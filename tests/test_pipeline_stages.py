@@ -83,3 +83,38 @@ def test_message_rates_are_counts_per_second_between_records():
     assert r.since_last(3.0, Counter(A=31)) == {}                         # no time passed
     r.restart()
     assert r.since_last(10.0, Counter(A=50)) == {}
+
+
+def test_the_shells_state_is_an_argument_the_pipeline_reports_and_never_writes():
+    """Log health, kernel drops and transmit errors come with each call (ShellState): the heartbeat's
+    LogState and the /gateway/stats record say them; the pipeline keeps no copy and changes nothing."""
+    import dataclasses
+
+    from gateway.config import load_config
+    from gateway.contract import load_database
+    from gateway.pipeline import CollectingSink, Pipeline
+    from gateway.stages import ShellState
+    from sim.scenario import Scenario, run_scenario
+
+    class FailedLog:
+        failed, log_errors = True, 4
+
+    db = load_database()
+    frames = run_scenario(Scenario(duration_s=3.0, seed=2)).frames
+    hb_id = db.get_message_by_name("GW_Heartbeat").frame_id
+    runs = {}
+    for name, shell in (("none", None), ("failed", ShellState(log=FailedLog(), kernel_drops=7, tx_errors=3))):
+        sink = CollectingSink()
+        p = Pipeline(db, load_config(), sink, ts_source="recorded")
+        before = dataclasses.replace(shell) if shell is not None else None
+        out = [f for m in frames for f in (p.on_frame(m, shell) if shell is not None else p.on_frame(m))]
+        p.finish(shell) if shell is not None else p.finish()
+        assert not hasattr(p, "log") and shell == before           # nothing kept, nothing written
+        hb = [db.decode_message(f.arbitration_id, f.data) for f in out if f.arbitration_id == hb_id]
+        runs[name] = (hb, sink.records["/gateway/stats"][-1])
+    hb, stats = runs["failed"]
+    assert hb and all(str(h["LogState"]) == "ERROR" for h in hb)
+    assert (stats["dropped"], stats["log_errors"], stats["tx_errors"]) == (7, 4, 3)
+    hb, stats = runs["none"]
+    assert hb and all(str(h["LogState"]) == "OFF" for h in hb)
+    assert (stats["dropped"], stats["log_errors"], stats["tx_errors"]) == (0, 0, 0)

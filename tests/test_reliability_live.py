@@ -36,6 +36,7 @@ from gateway.pipeline import Pipeline
 from gateway.recording import McapLog
 from gateway.recording.reader import iter_frames, iter_json, summary
 from gateway.runtime.live import StopFlag, run_live
+from gateway.stages import ShellState
 from test_reliability_helpers import CFG, DB, engine_faults, steady_frames
 
 REPO = Path(__file__).resolve().parent.parent
@@ -91,13 +92,12 @@ def _health_frames(frames: list[can.Message]) -> list[tuple[float, str]]:
 def _gateway(channel: str, log: McapLog | None, *, factory=None, **kw):
     sink = log if log is not None else __import__("gateway.pipeline", fromlist=["CollectingSink"]).CollectingSink()
     p = Pipeline(DB, CFG, sink, ts_source="bus")
-    p.log = log
     stop = StopFlag()
     res = {}
     open_bus = factory or (lambda: can.Bus(interface="virtual", channel=channel))
 
     def body():
-        res["result"] = run_live(open_bus, p, stop, clock=time.time, **kw)
+        res["result"] = run_live(open_bus, p, stop, clock=time.time, shell=ShellState(log=log), **kw)
     th = threading.Thread(target=body, daemon=True)
     return p, stop, th, res
 
@@ -236,7 +236,7 @@ def test_a_transmit_that_finds_the_interface_down_is_a_bus_error_and_one_reconne
     assert len(errors) == 1 and "transmit failed" in errors[0]["text"], kinds
     assert "bus_gap" in kinds, kinds
     assert result.reconnects == 1 and opened["n"] == 2
-    assert p.stats.tx_errors >= 1 + 5                  # the one that lost the bus and the ones after the reopen
+    assert result.tx_errors >= 1 + 5                  # the one that lost the bus and the ones after the reopen
     assert result.sent > 30                             # and the gateway transmits again
     health = [h["health_state"] for h in iter_json(tmp_path / "tx.mcap", "/apu/health")]
     assert health[-1] == "NORMAL", health
@@ -256,7 +256,7 @@ def test_a_full_transmit_queue_is_counted_and_the_bus_kept(tmp_path, virtual_cha
     p, result = _run_with(virtual_channel, log, sender, factory=lambda: QueueFull(virtual_channel, 10, 5))
     kinds = [e["kind"] for e in iter_json(tmp_path / "q.mcap", "/gateway/events")]
     assert "bus_error" not in kinds and result.reconnects == 0, kinds
-    assert p.stats.tx_errors == 5
+    assert result.tx_errors == 5
 
 
 def test_a_log_that_fails_mid_run_does_not_stop_the_gateway_transmitting(tiny_disk, virtual_channel):
@@ -283,7 +283,7 @@ def test_a_log_that_fails_mid_run_does_not_stop_the_gateway_transmitting(tiny_di
     assert last_gw > seen[-1].timestamp - 0.5
     states = _health_frames(seen)
     assert states[-1][1] == "NORMAL"
-    assert p.stats.log_errors > 0 or log.log_errors > 0
+    assert log.log_errors > 0
 
 
 def test_unwritable_log_path_is_exit_2_naming_it(tmp_path, capsys):

@@ -23,6 +23,7 @@ from gateway.pipeline import CollectingSink, Pipeline
 from gateway.recording import McapLog
 from gateway.recording.reader import iter_frames, iter_json
 from gateway.runtime.live import StopFlag, run_live
+from gateway.stages import ShellState
 from gateway.runtime.receive import SO_RXQ_OVFL, SO_TIMESTAMPNS, BusReceiver, open_receiver, parse_control
 from test_reliability_helpers import CFG, DB, steady_frames
 from test_reliability_live import Sender
@@ -44,7 +45,6 @@ def test_a_tick_ahead_of_queued_frames_is_not_a_backwards_timestamp():
 def test_live_run_with_a_host_clock_ahead_of_the_frames_counts_no_error(tmp_path, virtual_channel):
     log = McapLog(tmp_path / "ahead.mcap")
     p = Pipeline(DB, CFG, log, ts_source="bus")
-    p.log = log
     stop = StopFlag()
     calls = {"n": 0}
 
@@ -53,7 +53,8 @@ def test_live_run_with_a_host_clock_ahead_of_the_frames_counts_no_error(tmp_path
         return time.time() + 0.5
 
     th = threading.Thread(target=run_live, args=(lambda: can.Bus(interface="virtual", channel=virtual_channel),
-                                                 p, stop), kwargs={"clock": clock_ahead}, daemon=True)
+                                                 p, stop), kwargs={"clock": clock_ahead, "shell": ShellState(log=log)},
+                          daemon=True)
     th.start()
     time.sleep(0.2)
     sender = Sender(virtual_channel, steady_frames(3.0, seed=3))

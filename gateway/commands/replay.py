@@ -11,6 +11,7 @@ from gateway.errors import UsageError
 from gateway.liveview.options import add_foxglove_arguments, open_live_view, pace
 from gateway.pipeline import Pipeline
 from gateway.runtime.replay import replay_file
+from gateway.stages import ShellState
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
 from gateway.maintenance.history import DEFAULT_HISTORY, FaultHistory
 from gateway.maintenance.report import cycle_lines
@@ -95,7 +96,6 @@ examples:
         pipeline = Pipeline(db, cfg, TeeSink(log if log is not None else NullSink(), timeline,
                                              view and view.sink), ts_source="recorded",
                             unit_history=load_history(store_path, args.unit), history=history, unit=args.unit)
-        pipeline.log = log
         if view is not None:
             pipeline.stats_sources["foxglove"] = view.stats
             print(f"apugw replay: {view.startup_line()}", file=sys.stderr, flush=True)
@@ -103,7 +103,8 @@ examples:
                 print(f"apugw replay: no Foxglove client subscribed within {args.foxglove_wait:g} s; replaying",
                       file=sys.stderr)
         try:
-            res = replay_file(src, pipeline, speed=pace(args), include_tx=args.include_tx)
+            res = replay_file(src, pipeline, speed=pace(args), include_tx=args.include_tx,
+                              shell=ShellState(log=log))
         except UsageError:
             if log is not None:
                 log.close()

@@ -11,6 +11,7 @@ from gateway.commands.common import add_common_arguments, default_log_path, load
 from gateway.liveview.options import add_foxglove_arguments, open_live_view
 from gateway.pipeline import Pipeline
 from gateway.runtime.live import StopFlag, run_live, tune_socketcan
+from gateway.stages import ShellState
 from gateway.runtime.sinks import NullSink, TeeSink, TimelineSink
 from gateway.maintenance.history import DEFAULT_HISTORY, FaultHistory
 from gateway.maintenance.report import cycle_lines
@@ -88,7 +89,6 @@ examples:
         store_path = args.store or DEFAULT_STORE
         pipeline = Pipeline(db, cfg, sink, listen_only=args.listen_only, ts_source="bus",
                             unit_history=load_history(store_path, args.unit), history=history, unit=args.unit)
-        pipeline.log = log
         if view is not None:
             pipeline.stats_sources["foxglove"] = view.stats
         first = [bus]
@@ -100,6 +100,7 @@ examples:
             tune_socketcan(b)
             return b
 
+        shell = ShellState(log=log)   # the loop counts drops and transmit errors into it
         stop = StopFlag()
         stop.install()
         printed = 0
@@ -120,7 +121,8 @@ examples:
         if view is not None:
             print(f"apugw run: {view.startup_line()}", file=sys.stderr, flush=True)
         try:
-            res = run_live(factory, pipeline, stop, clock=time.time, on_idle=idle, duration_s=args.duration)
+            res = run_live(factory, pipeline, stop, clock=time.time, on_idle=idle, duration_s=args.duration,
+                           shell=shell)
         finally:
             if log is not None:
                 log.close()
@@ -140,7 +142,7 @@ examples:
             print(f"apugw run: {remember_cycle(store_path, args.unit, source, pipeline.diagnoser)}", file=sys.stderr)
         st = pipeline.stats
         print(f"apugw run: {st.frames_rx} frames received, {st.frames_tx} sent, {st.error_total()} frame errors, "
-              f"{st.clashes} id clashes, {res.reconnects} reconnects, {st.dropped} dropped by the kernel "
+              f"{st.clashes} id clashes, {res.reconnects} reconnects, {shell.kernel_drops} dropped by the kernel "
               f"(received by {res.receiver}); health {pipeline.health_state}", file=sys.stderr)
         if log is not None and log.error:
             print(f"apugw run: the log could not be written completely: {log.error}", file=sys.stderr)

@@ -24,6 +24,7 @@ from typing import Callable
 import can
 
 from gateway.pipeline import Pipeline
+from gateway.stages import ShellState
 from gateway.runtime.receive import SO_MEMINFO, kernel_drops, open_receiver  # noqa: F401 (SO_MEMINFO: re-exported)
 
 
@@ -35,6 +36,7 @@ class LiveResult:
     reconnects: int = 0
     wall_s: float = 0.0
     kernel_drops: int | None = None
+    tx_errors: int = 0        # transmits that failed (counted in the shell's state as they happen)
     receiver: str = ""        # how frames were received: "recvmmsg" (batches) or "python-can recv"
 
 
@@ -86,14 +88,15 @@ def tune_socketcan(bus: can.BusABC, rcvbuf_bytes: int = 4 * 1024 * 1024) -> dict
 def run_live(open_bus: Callable[[], can.BusABC], pipeline: Pipeline, stop: StopFlag, *,
              clock: Callable[[], float] = time.time, tick_s: float = 0.02, max_backoff_s: float = 5.0,
              on_idle: Callable[[], None] | None = None, duration_s: float | None = None,
-             batch: int = 64) -> LiveResult:
+             batch: int = 64, shell: ShellState | None = None) -> LiveResult:
     """Run until `stop.stop` (or `duration_s` of wall time). `clock` must be the clock of the bus's timestamps.
 
     batch: frames taken per receive where the bus allows it (gateway.runtime.receive); 1 gives
-    python-can's recv, one frame per call.
+    python-can's recv, one frame per call. shell: the shell's state (its log; the loop counts the
+    kernel's drops and the transmit errors into it), handed to the pipeline with every call.
     """
     return LiveLoop(open_bus, pipeline, stop, clock=clock, tick_s=tick_s, max_backoff_s=max_backoff_s,
-                    on_idle=on_idle, duration_s=duration_s, batch=batch).run()
+                    on_idle=on_idle, duration_s=duration_s, batch=batch, shell=shell).run()
 
 
 class LiveLoop:
@@ -110,10 +113,11 @@ class LiveLoop:
     DROPS_PERIOD_S = 0.5
 
     def __init__(self, open_bus, pipeline: Pipeline, stop: StopFlag, *, clock, tick_s, max_backoff_s,
-                 on_idle, duration_s, batch):
+                 on_idle, duration_s, batch, shell=None):
         self.open_bus, self.pipeline, self.stop, self.clock = open_bus, pipeline, stop, clock
         self.tick_s, self.max_backoff_s, self.on_idle, self.duration_s = tick_s, max_backoff_s, on_idle, duration_s
         self.batch = batch
+        self.shell = shell if shell is not None else ShellState()
         self.res = LiveResult()
         self.tx_lost = False          # the bus was lost and no transmit has succeeded since
         self.drops_base = 0           # drops of the sockets closed by reconnects
@@ -125,8 +129,8 @@ class LiveLoop:
 
     def _update_drops(self, d: int | None) -> None:
         if d is not None:
-            self.pipeline.stats.dropped = self.drops_base + d     # (a new socket counts from 0)
-            self.res.kernel_drops = self.pipeline.stats.dropped
+            self.shell.kernel_drops = self.drops_base + d     # (a new socket counts from 0)
+            self.res.kernel_drops = self.shell.kernel_drops
 
     def run(self) -> LiveResult:
         wall0 = time.monotonic()
@@ -148,7 +152,7 @@ class LiveLoop:
                     self._update_drops(self.receiver.kernel_drops())
                     next_drops = mono + self.DROPS_PERIOD_S
                 if not frames:
-                    lost = self._transmit(pipeline.tick(self.clock()))
+                    lost = self._transmit(pipeline.tick(self.clock(), self.shell))
                     if self.on_idle:
                         self.on_idle()
                 else:
@@ -160,16 +164,17 @@ class LiveLoop:
         finally:
             self._close()
         self.res.wall_s = time.monotonic() - wall0
+        self.res.tx_errors = self.shell.tx_errors
         return self.res
 
     def _process(self, frames: list[can.Message]) -> Exception | None:
         """A batch of received frames through the pipeline, the log's lock held once for all of them."""
         self.res.frames += len(frames)
         lost = None
-        held = getattr(self.pipeline.log, "held", None)
+        held = getattr(self.shell.log, "held", None)
         with held() if held is not None else contextlib.nullcontext():
             for msg in frames:
-                out = self.pipeline.on_frame(msg)
+                out = self.pipeline.on_frame(msg, self.shell)
                 if out and (exc := self._transmit(out)) is not None and lost is None:
                     lost = exc            # the rest of the batch is still processed and logged;
                     self.tx_lost = True   # its transmit errors are only counted
@@ -182,7 +187,7 @@ class LiveLoop:
             self.bus.shutdown()
         except Exception:
             pass
-        self.pipeline.finish()
+        self.pipeline.finish(self.shell)
 
     def _transmit(self, out: list[can.Message]) -> Exception | None:
         """Send the pipeline's frames; the error that says the interface is gone, else None."""
@@ -192,7 +197,7 @@ class LiveLoop:
                 self.res.sent += 1
                 self.tx_lost = False
             except (can.CanError, OSError) as exc:
-                self.pipeline.stats.tx_errors += 1
+                self.shell.tx_errors += 1
                 if not self.tx_lost and _interface_down(exc):
                     return exc
         return None
@@ -202,8 +207,9 @@ class LiveLoop:
         self.tx_lost = True       # while the interface stays down, its transmit errors are only counted
         self.pipeline.event(self.clock(), "bus_error", f"{what} failed: {exc}; reconnecting")
         self.res.reconnects += 1
-        self.drops_base = self.pipeline.stats.dropped
-        bus = _reopen(self.bus, self.open_bus, self.pipeline, self.stop, self.clock, 0.1, self.max_backoff_s)
+        self.drops_base = self.shell.kernel_drops
+        bus = _reopen(self.bus, self.open_bus, lambda now: self.pipeline.tick(now, self.shell), self.pipeline.event,
+                      self.stop, self.clock, 0.1, self.max_backoff_s)
         if bus is None:
             return False
         self._attach(bus)
@@ -222,7 +228,7 @@ def _interface_down(exc: Exception) -> bool:
     return code in _DOWN_ERRNOS
 
 
-def _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s):
+def _reopen(bus, open_bus, tick, event, stop, clock, backoff, max_backoff_s):
     try:
         bus.shutdown()
     except Exception:
@@ -230,13 +236,13 @@ def _reopen(bus, open_bus, pipeline, stop, clock, backoff, max_backoff_s):
     t_lost = clock()
     while not stop.stop:
         time.sleep(backoff)
-        pipeline.tick(clock())  # COMM_FAULT shows while the bus is gone
+        tick(clock())  # COMM_FAULT shows while the bus is gone
         try:
             new = open_bus()
         except Exception as exc:
             backoff = min(max_backoff_s, backoff * 2)
-            pipeline.event(clock(), "bus_reopen_failed", f"{exc}; next try in {backoff:.1f} s")
+            event(clock(), "bus_reopen_failed", f"{exc}; next try in {backoff:.1f} s")
             continue
-        pipeline.event(clock(), "bus_gap", f"bus back after {clock() - t_lost:.2f} s")
+        event(clock(), "bus_gap", f"bus back after {clock() - t_lost:.2f} s")
         return new
     return None

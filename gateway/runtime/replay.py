@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass, field
 
 from gateway.pipeline import Pipeline
+from gateway.stages import ShellState
 from gateway.recording.logfiles import read_frames
 
 
@@ -43,7 +44,8 @@ class _Progress:
 
 
 def replay_file(path, pipeline: Pipeline, *, realtime: bool = False, progress: bool | None = None,
-                include_tx: bool = False, speed: float | None = None) -> ReplayResult:
+                include_tx: bool = False, speed: float | None = None,
+                shell: ShellState | None = None) -> ReplayResult:
     """Feed every received frame of `path` to `pipeline` in file order.
 
     `speed` X paces the frames at X times their recorded timing (`realtime` is speed 1); None or 0:
@@ -51,8 +53,10 @@ def replay_file(path, pipeline: Pipeline, *, realtime: bool = False, progress: b
 
     Frames that the file records as transmitted by a gateway (direction tx in an
     MCAP log) are not fed unless `include_tx`: they are the recorded gateway's
-    own output, and feeding them would show up as id clashes.
+    own output, and feeding them would show up as id clashes. `shell`: the shell's state (its
+    log), handed to the pipeline with every frame.
     """
+    shell = shell if shell is not None else ShellState()
     res = ReplayResult()
     prog = _Progress(sys.stderr.isatty() if progress is None else progress)
     wall0 = time.perf_counter()
@@ -71,11 +75,11 @@ def replay_file(path, pipeline: Pipeline, *, realtime: bool = False, progress: b
         if res.first_t is None:
             res.first_t = msg.timestamp
         res.last_t = msg.timestamp
-        pipeline.on_frame(msg)
+        pipeline.on_frame(msg, shell)
         res.frames += 1
         if res.frames % 4096 == 0:
             prog.update(res.frames, msg.timestamp - (res.first_t or 0))
-    pipeline.finish()
+    pipeline.finish(shell)
     prog.update(res.frames, None if res.last_t is None else res.last_t - (res.first_t or 0), force=True)
     prog.done()
     res.wall_s = time.perf_counter() - wall0

@@ -10,11 +10,8 @@ from dataclasses import dataclass, field
 class Stats:
     frames_rx: int = 0
     frames_tx: int = 0
-    tx_errors: int = 0
     unknown_ids: int = 0
     clashes: int = 0
-    dropped: int = 0          # frames the bus/kernel reports lost before we saw them
-    log_errors: int = 0
     vectors: int = 0
     decoded: int = 0          # frames whose values reached the assembler
     errors: Counter = field(default_factory=Counter)
@@ -23,12 +20,13 @@ class Stats:
     def error_total(self) -> int:
         return sum(self.errors.values())
 
-    def record(self, t: float, rates: dict | None = None) -> dict:
-        """The /gateway/stats record at t (schema gateway.recording.schemas.stats)."""
+    def record(self, t: float, rates: dict | None, shell) -> dict:
+        """The /gateway/stats record at t (schema gateway.recording.schemas.stats), the shell's
+        counters (a gateway.stages.ShellState) with the pipeline's."""
         return {"t": t, "frames_rx": self.frames_rx, "frames_tx": self.frames_tx, "rates_fps": rates or {},
                 "errors": dict(self.errors), "unknown_ids": self.unknown_ids, "clashes": self.clashes,
-                "dropped": self.dropped, "log_errors": self.log_errors, "vectors": self.vectors,
-                "decoded": self.decoded, "tx_errors": self.tx_errors}
+                "dropped": shell.kernel_drops, "log_errors": shell.log_errors, "vectors": self.vectors,
+                "decoded": self.decoded, "tx_errors": shell.tx_errors}
 
 
 class MessageRates:

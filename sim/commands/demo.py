@@ -10,6 +10,7 @@ import can
 
 from gateway.commands.common import add_common_arguments, default_log_path, load_inputs, open_log
 from gateway.errors import UsageError
+from gateway.stages import ShellState
 from gateway.evaluation.rmse import rmse_table
 from gateway.liveview.options import add_foxglove_arguments, open_live_view, pace
 from gateway.maintenance.report import cycle_lines, faults_in
@@ -72,7 +73,7 @@ examples:
         timeline = TimelineSink()
         collect = CollectingSink(keep_frames=False, topics={"/apu/measurement", "/apu/estimate"})
         pipeline = Pipeline(db, cfg, TeeSink(log, timeline, collect, view and view.sink), ts_source="bus")
-        pipeline.log = log
+        shell = ShellState(log=log)
         speed = pace(args)
         if view is not None:
             pipeline.stats_sources["foxglove"] = view.stats
@@ -112,11 +113,11 @@ examples:
                 ecu.send(item)
                 sent += 1
                 while (m := gw.recv(0)) is not None:
-                    for f in pipeline.on_frame(m):
+                    for f in pipeline.on_frame(m, shell):
                         gw.send(f)
                 while ecu.recv(0) is not None:  # the gateway's frames, as the ECU's side of the bus sees them
                     seen_by_ecu += 1
-            pipeline.finish()
+            pipeline.finish(shell)
         finally:
             ecu.shutdown()
             gw.shutdown()
