@@ -32,15 +32,16 @@ from gateway.assembly import Assembler
 from gateway.codec.decode import FastDecoder
 from gateway.codec.e2e import CounterMonitor
 from gateway.codec.encode import GatewayEncoder
-from gateway.contract import ECU_MESSAGES, HYPOTHESES, MEASURED_NAMES
+from gateway.contract import ECU_MESSAGES
 from gateway.diagnosis import Diagnoser
 from gateway.estimation.model import STATE_NAMES
 from gateway.faults import FaultCatalogue
-from gateway.faults import dm1 as dm1_codec
 from gateway.maintenance import MaintenanceNode
 from gateway.recording import schemas
 from gateway.sink import STEP_TOPICS, CollectingSink, Sink, sink_wants
 from gateway.stages import CommSupervisor, FrameClock, MessageRates, ShellState, Stats, StepRecorder, TransmitSchedule
+from gateway.stages.dm1 import dm1_messages
+from gateway.stages.intake import FrameIntake
 from gateway.stages.steps import _named  # noqa: F401 (tests compare records with it)
 from gateway.trend.monitor import TrendMonitor
 
@@ -94,13 +95,13 @@ class Pipeline:
         self.catalogue = FaultCatalogue.default()
         self.encoder = GatewayEncoder(db)
         self.own_ids = self.encoder.own_ids
-        self.ecu_names = set(ECU_MESSAGES)
         self.clock = FrameClock(a["max_gap_s"])
         self.comm = CommSupervisor(ECU_MESSAGES, self.counters, c["silence_timeout_s"], int(c["stuck_counter_frames"]))
         self.schedule = TransmitSchedule({
             "health": tx["health_period_s"], "probs": tx["probabilities_period_s"], "est": tx["estimates_period_s"],
             "heartbeat": tx["heartbeat_period_s"], "dm1": tx["dm1_period_s"], "stats": lg["stats_period_s"]})
         self.stats = Stats()
+        self.intake = FrameIntake(self.decoder, self.counters, self.assembler, self.comm, self.stats, ECU_MESSAGES)
         self.last_step = None          # latest DiagnosisStep
         self.health_state = "COMM_FAULT"
         self.dm1_codes: tuple = ()
@@ -145,14 +146,9 @@ class Pipeline:
         return self.comm.ok
 
     def _register_channels(self) -> None:
-        s = self.sink
-        s.add_channel("/apu/measurement", schemas.measurement(self.db))
-        s.add_channel("/apu/estimate", schemas.estimate(list(STATE_NAMES)))
-        s.add_channel("/apu/innovation", schemas.innovation(list(MEASURED_NAMES)))
-        s.add_channel("/apu/posterior", schemas.posterior(list(HYPOTHESES)))
-        s.add_channel("/apu/health", schemas.health())
-        s.add_channel("/gateway/stats", schemas.stats())
-        s.add_channel("/gateway/events", EVENTS_SCHEMA)
+        for topic, schema in schemas.standard(STATE_NAMES, self.db).items():
+            self.sink.add_channel(topic, schema)
+        self.sink.add_channel("/gateway/events", EVENTS_SCHEMA)
 
     # -- the shell calls these ----------------------------------------------------------------
     def on_frame(self, msg: can.Message, shell: ShellState = _NO_SHELL) -> list[can.Message]:
@@ -178,45 +174,12 @@ class Pipeline:
             self.event(t, "id_clash", f"frame 0x{msg.arbitration_id:X} on one of the gateway's own ids "
                                        "from another node (spoofing or id clash); ignored")
             return self._schedule(self.clock.now, shell)
-        vector = self._decode(key, msg, t, time_ok)
+        vector = self.intake.vector(key, msg, t, time_ok)
         if vector is None:
             return self._schedule(self.clock.now, shell)
         out = self._step(vector)
         out.extend(self._schedule(self.clock.now, shell))
         return out
-
-    def _decode(self, key, msg: can.Message, t: float, time_ok: bool):
-        """Decode and check one frame; its values to the assembler. The vector it completes, or None."""
-        st = self.stats
-        fields = self.decoder.decode_fields(key, msg.data)
-        if fields is None:
-            st.unknown_ids += 1
-            st.errors["unknown_id"] += 1
-            return None
-        name, values, invalid, problem, counter = fields
-        st.per_message[name] += 1
-        ecu = name in self.ecu_names
-        if ecu and msg.is_fd:
-            st.errors["fd_unexpected"] += 1
-            return None
-        if problem is not None:
-            st.errors[problem] += 1
-            return None
-        if counter is not None:
-            kind = self.counters.check(name, counter)
-            if kind is not None:
-                st.errors[kind] += 1
-                if kind == "counter_repeat":
-                    # a repeated frame carries no new sample; a stuck counter is a frozen ECU
-                    return None
-        for kind in invalid.values():
-            st.errors[kind] += 1
-        if not time_ok:
-            return None
-        st.decoded += 1
-        if ecu:
-            self.comm.good_frame(name, t)
-        return self.assembler.add_values(name, t, values)
 
     def _new_time_base(self, t: float) -> None:
         """Frame time jumped and the jump was confirmed: restart everything that is timed by it."""
@@ -305,20 +268,7 @@ class Pipeline:
     def _send_dm1(self, t: float) -> list[can.Message]:
         """DM1 with the latched codes: one frame for up to one DTC, J1939-21 BAM for more."""
         self.schedule.sent("dm1", t)
-        return self._emit(lambda: self._dm1_frames(t))
-
-    def _dm1_frames(self, t: float) -> list[can.Message]:
-        occurrences = self.diagnoser.alarms.occurrences
-        dtcs, lamps = [], set()
-        for fault in self.dm1_codes:
-            e = self.catalogue[fault]
-            if e.spn is None:
-                continue
-            dtcs.append(dm1_codec.Dtc(e.spn, e.fmi, occurrences.get(fault, 1)))
-            if e.lamp:
-                lamps.add(e.lamp)
-        return [can.Message(timestamp=t, arbitration_id=fid, is_extended_id=True, data=data, is_rx=False)
-                for fid, data in dm1_codec.dm1_frames(dtcs, lamps)]
+        return self._emit(lambda: dm1_messages(self.catalogue, self.dm1_codes, self.diagnoser.alarms.occurrences, t))
 
     def _heartbeat(self, t: float, shell: ShellState) -> can.Message:
         log_state = shell.log_state
