@@ -61,10 +61,7 @@ class ThresholdBaseline:
         bc = _bconf(config)
         self.threshold = float(bc.get("threshold_sigma", 4.0))
         self.persist = int(bc.get("threshold_persist_steps", 25))
-        # min over the last `persist` (z, channel) pairs by a monotonic queue (the same minimum as
-        # min() over them, in O(1) a step): (step number, pair), pairs increasing from the front
-        self._window: deque = deque()
-        self._k = 0
+        self._window: deque = deque(maxlen=self.persist)   # the last `persist` (z, channel) pairs
         self.model = ApuModel(ModelParams.from_config(config["model"]))
         self._ul = [float(v) for v in config["ekf"]["u_default"]]     # the inputs, last valid held
         self._sigma = [float(v) for v in config["ekf"]["r_sigma"]]     # each channel's noise sigma
@@ -81,22 +78,13 @@ class ThresholdBaseline:
         if key != self._nominal_key:                           # inputs change rarely: one schedule per change
             self._nominal = self.model.steady_state_fast(ul)
             self._nominal_key = key
-        best, i = 0.0, 0
-        nominal, sigma = self._nominal, self._sigma
-        for j in range(len(y_in)):           # (indexing: cheaper than unpacking a zip of four lists)
-            if ok_in[j]:
-                z = abs(y_in[j] - nominal[j]) / sigma[j]
-                if z > best:                                   # NaN compares False: skipped
-                    best, i = z, j
-        item = (best, i)
-        window = self._window
-        k = self._k = self._k + 1
-        while window and window[-1][1] >= item:   # an older pair no smaller is never the minimum again
-            window.pop()
-        window.append((k, item))
-        if window[0][0] <= k - self.persist:        # the oldest pair has left the last `persist`
-            window.popleft()
-        score, i = window[0][1]
+        best, i = 0.0, 0                     # the largest z = |y - nominal| / sigma of a valid channel
+        for j, (y, ok, nominal, sigma) in enumerate(zip(y_in, ok_in, self._nominal, self._sigma)):
+            z = abs(y - nominal) / sigma if ok else 0.0
+            if z > best:                                               # NaN compares False: skipped
+                best, i = z, j
+        self._window.append((best, i))
+        score, i = min(self._window)        # the largest z must persist over the last `persist` steps
         decision = _CHANNEL_FAULT[MEASURED_NAMES[i]] if score > self.threshold else "healthy"
         return BaselineStep(m.t, score, decision)
 
