@@ -69,6 +69,27 @@ def test_healthy_scatter_gives_no_crossing_in_horizon():
         assert c.status in ("no_trend", "beyond_horizon"), c
 
 
+def test_chance_slope_at_few_records_is_no_trend():
+    """A healthy unit's first 7 EGT margins with a chance fall (slope 3.6 se from zero, 5 degrees of
+    freedom: a t-tail of ~0.8 %, not a 3-sigma event) get no crossing; the same slope-to-se ratio over
+    40 records (a t-tail of ~2e-5) is a trend and gets its cycles left."""
+    cfg = load_config()
+    k = np.arange(7.0)
+    y = 180.0 - 2.0 * k + 1.6 * np.array([1.5, -2.0, 0.5, 2.0, -1.0, -2.5, 1.5])
+    fit = fc.fit_trend(k, y)
+    assert fit.dof == 5 and 3.4 < -fit.slope_t < 3.7
+    c = forecast_parameter(cfg, "egt_margin_k", k, y)
+    assert c.status == "no_trend", c
+    k = np.arange(40.0)
+    y = 50.0 - 0.3 * k + np.random.default_rng(3).normal(0, 4, k.size)
+    fit = fc.fit_trend(k, y)
+    assert 4.0 < -fit.slope_t < 5.0
+    c = forecast_parameter(cfg, "egt_margin_k", k, y)
+    assert c.status == "forecast" and 100 < c.median < 160, c
+    # the threshold: 5.5 se at 5 degrees of freedom, the normal 3 with many
+    assert 5.4 < fc.slope_threshold(3.0, 5) < 5.6 and abs(fc.slope_threshold(3.0, 10_000) - 3.0) < 0.01
+
+
 def _check_half_life(plan, runs, alpha=0.2):
     s = bt.score(plan, runs)
     assert s["status"] == "forecast", s

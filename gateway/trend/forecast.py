@@ -13,9 +13,16 @@ covers a future record's value, scatter included.
 
 Cycles to limit L from the newest cycle k_n: the median is where the fitted mean crosses L; the
 interval ends are where the upper and lower prediction bounds cross L (the bound nearer the limit
-crosses first: the early end). A forecast is only made when the slope points toward the limit by at
-least `significance` standard errors; otherwise the unit has "no significant trend" (a healthy unit's
-scatter must not produce a "N cycles left"). A crossing beyond `horizon` cycles is reported as beyond.
+crosses first: the early end). A forecast is only made when the slope points toward the limit and is
+significant: `significance` is given in normal standard errors (3: a one-sided tail of
+P = 1 - Phi(3) = 0.00135), and since se(b1) is itself estimated from the n - 2 residuals, b1 / se(b1)
+is Student-t with n - 2 degrees of freedom, so the slope counts when::
+
+    |b1| / se(b1) >= t_(n-2)^-1(Phi(significance))     (19 at 2 dof, 5.5 at 5, 3.3 at 30, 3.0 at 1000)
+
+otherwise the unit has "no significant trend" (a healthy unit's scatter must not produce a "N cycles
+left"; at few records a chance slope 3 se from zero is far likelier than 3 normal sigmas). A crossing
+beyond `horizon` cycles is reported as beyond.
 
 Metrics (Saxena et al., "Metrics for offline evaluation of prognostic performance", IJPHM 2010; the
 NASA Prognostics Center of Excellence definitions):
@@ -30,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import numpy as np
 
@@ -144,6 +152,13 @@ class CyclesToLimit:
     horizon_text: str = ""
 
 
+def slope_threshold(significance: float, dof: int) -> float:
+    """The |b1| / se(b1) a slope must reach: the Student-t (dof) quantile of the same one-sided tail as
+    `significance` normal standard errors (see the module docstring)."""
+    from scipy import stats as _stats  # imported on first use: scipy.stats costs ~1 s to import
+    return float(_stats.t.ppf(NormalDist().cdf(float(significance)), max(int(dof), 1)))
+
+
 def _first_crossing(f, k0: float, horizon: float, limit: float, direction: str) -> float | None:
     """Smallest dk in (0, horizon] where f(k0 + dk) reaches the limit (grid then bisection), or None."""
     grid = np.linspace(0.0, horizon, int(min(4000, max(50, horizon * 4))) + 1)
@@ -189,7 +204,8 @@ def cycles_to_limit(parameter: str, cycles, values, limit: float, direction: str
     if (now <= limit) if direction == "min" else (now >= limit):
         out.status, out.median, out.lo, out.hi = "at_limit", 0.0, 0.0, 0.0
         return out
-    if toward * fit.coef[1] * (fit.sign if model == "exponential" else 1.0) <= 0 or abs(fit.slope_t) < significance:
+    if toward * fit.coef[1] * (fit.sign if model == "exponential" else 1.0) <= 0 or \
+            abs(fit.slope_t) < slope_threshold(significance, fit.dof):
         out.status = "no_trend"
         return out
     med = _first_crossing(fit.mean, k0, horizon, limit, direction)
