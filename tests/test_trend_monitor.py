@@ -109,3 +109,39 @@ def test_trend_usage_errors(tmp_path):
                  str(tmp_path / "t.sqlite")]) == 2
     assert main(["sim", "--cycles", "3", "--degrade", "bearing", "-o", str(tmp_path)]) == 2      # no --rate
     assert main(["sim", "--cycles", "3", "--degrade", "bearing", "--rate", "1", "-o", str(tmp_path / "x.mcap")]) == 2
+
+
+def _run_record(load_kw: float, magnitude: float, seed: int = 6, duration_s: float = 150.0) -> dict:
+    """The run record of one ISA cycle at a steady generator load, with a turbine fault of magnitude
+    (K of EGT excess at full power; 0: healthy), of the same unit (mismatch 0)."""
+    from gateway.pipeline import CollectingSink
+    from sim.profiles import Profile
+    prof = Profile(duration_s=duration_s, inlet_temp_k=288.15, ambient_pressure_kpa=101.325,
+                   generator_steps=[(38.0, load_kw)], bleed_steps=[])
+    fault = dict(fault="egt_overtemp", onset_s=0.0, ramp_s=0.0, magnitude=magnitude) if magnitude else {}
+    sc = Scenario(duration_s=duration_s, seed=seed, mismatch=0.0, profile=prof, **fault)
+    sink = CollectingSink(keep_frames=False, topics={"/apu/trend"})
+    pipe = Pipeline(load_database(), load_config(), sink, listen_only=True)
+    for kind, obj in ScenarioRun(sc):
+        if kind == "frame":
+            pipe.on_frame(obj)
+    pipe.finish()
+    return [r for r in sink.records["/apu/trend"] if r["kind"] == "run"][-1]
+
+
+def test_egt_margin_lost_to_a_turbine_fault_does_not_depend_on_the_load():
+    """A worn turbine's loss of EGT margin (healthy minus degraded, same unit, same noise) measured in a
+    cycle at 5 kW is the loss measured at the 45 kW reference, within 5 % (4 K of ~80 K): the EKF's
+    offset at the cycle's lower fuel-air term is scaled up to the reference's. Added unchanged (the
+    offset grows with the fuel burnt) it read the part-load cycle ~11 % healthier."""
+    loss, worn = {}, {}
+    for load in (45.0, 5.0):
+        healthy, worn[load] = _run_record(load, 0.0), _run_record(load, 120.0)
+        assert healthy["steady_s"] > 60.0 and abs(worn[load]["load_kw"] - load) < 0.5
+        loss[load] = healthy["egt_margin_k"] - worn[load]["egt_margin_k"]
+    assert loss[45.0] > 60.0
+    assert abs(loss[5.0] / loss[45.0] - 1.0) < 0.05, loss
+    rec = worn[5.0]
+    q, w_ref = rec["fuel_air_kgh"], rec["uncorrected"]["fuel_flow_ref_kgh"]
+    assert q < 0.9 * w_ref and math.isclose(q, rec["fuel_flow_kgh"], rel_tol=0.02)     # ISA, 100 % speed
+    assert math.isclose(rec["egt_offset_ref_k"], rec["health"]["egt_offset"]["value"] * w_ref / q)

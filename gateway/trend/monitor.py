@@ -21,11 +21,14 @@ Per-cycle record (kind "run", at shutdown or finish; kind "start" when the start
       W_s(L, B, delta, theta) = (f_d + f_b B/100) delta / sqrt(theta) + f_c + f_l L   (the type's fuel
                 schedule at 100 %, trend.toml)
       W_ref   = mean(W / W_s(actual conditions)) * W_s(L_ref, B_ref, 1, 1)
-      EGT_ref = e0 + et 288.15 + e1 W_ref + eb B_ref + el L_ref + mean(egt_offset)
+      EGT_ref = e0 + et 288.15 + e1 W_ref + eb B_ref + el L_ref + mean(egt_offset) W_ref / mean(q)
       margin  = egt_running_limit_k - EGT_ref
       P_100   = p0 + p1 + p2 + mean(oil_offset);  V_100 = v0 + v2 + mean(vib_excess)
 
-  then each of these (and the start parameters) less the type's residual ambient and load dependence
+  (q = W theta / (Nr delta), the EGT schedule's fuel-air term: the EGT offset is measured at the
+  cycle's q; a turbine's unextracted heat grows with the fuel burnt per unit of air, so the offset is
+  scaled to the reference's q = W_ref: egt_offset_at_reference), then each of these (and
+  the start parameters) less the type's residual ambient and load dependence
   c . [T_in - 288.15, h_p, L - L_ref, B - B_ref] ([trend.correction], gateway.trend.correction; the
   schedule-only values are kept under "uncorrected"). The schedules and corrections of a type are fitted
   from its healthy logs by gateway.trend.calibration.
@@ -65,6 +68,23 @@ FAULT_PARAMETER = {
 }
 
 
+def egt_offset_at_reference(offset_k: float, fuel_air_kgh: float, fuel_ref_kgh: float) -> float:
+    """The cycle's EGT offset referred to the reference point: dT_ref = dT * q_ref / q.
+
+    q = W theta / (Nr delta) is the schedule's fuel-air term (s_T = ... + e1 q + dT: the fuel's heat
+    per unit of air, air flow ~ Nr delta / theta), q_ref = W_ref at the reference point (theta = delta =
+    Nr = 1). A turbine that extracts less work leaves a fraction of the fuel's heat in the exhaust, so
+    its EGT excess grows with the fuel burnt per unit of air, dT = k q, like the rest of the fuelled
+    rise (and so does a unit's own spread of that rise); the EKF measures it at the cycle's q (a short
+    cycle's steady running is mostly below the reference load). Added unchanged to the schedule at
+    W_ref it read a part-load cycle as healthier than the unit is at the reference (on apu36 by ~20 %
+    of the turbine's loss). q <= 0 (no fuel flow estimate): the offset unchanged.
+    """
+    if not (fuel_air_kgh > 0.0 and math.isfinite(fuel_air_kgh) and math.isfinite(fuel_ref_kgh)):
+        return offset_k
+    return offset_k * fuel_ref_kgh / fuel_air_kgh
+
+
 def _f(x) -> float | None:
     if x is None:
         return None
@@ -83,9 +103,11 @@ class _RunAccumulator:
         self.var_sum = np.zeros(len(HEALTH_NAMES))
         self.tin = self.pamb = self.load = self.bleed = 0.0
         self.fuel_ratio = 0.0                              # sum of W / W_schedule
+        self.fuel = 0.0                                    # sum of W
+        self.fuel_air = 0.0                                # sum of q = W theta / (Nr delta)
         self.alarms: set[str] = set()
 
-    def add(self, dt, h, hstd, tin, pamb, fuel_ratio, load, bleed):
+    def add(self, dt, h, hstd, tin, pamb, fuel_ratio, load, bleed, fuel, fuel_air):
         self.n += 1
         self.dt_sum += dt
         self.h_sum += h
@@ -96,6 +118,8 @@ class _RunAccumulator:
         self.load += load
         self.bleed += bleed
         self.fuel_ratio += fuel_ratio
+        self.fuel += fuel
+        self.fuel_air += fuel_air
 
 
 class TrendMonitor:
@@ -203,7 +227,8 @@ class TrendMonitor:
             pamb = ul[U_PAMB] if uvl[U_PAMB] else P_STD
             theta, delta = tin / T_STD, pamb / P_STD
             ratio = xl[I_W] / max(self._fuel_schedule(load, bleed, delta, theta), 1e-6)
-            self.acc.add(dt, h, sd[5:], tin, pamb, ratio, load, bleed)
+            q = xl[I_W] * theta / (max(xl[I_N] / self.n_ref, self.p.nr_min) * delta)
+            self.acc.add(dt, h, sd[5:], tin, pamb, ratio, load, bleed, xl[I_W], q)
             if self.samples is not None:
                 self.samples.append((xl[I_W], load, bleed, tin, pamb))
             if not step.alarms and step.posterior[0] > 0.5:
@@ -258,9 +283,12 @@ class TrendMonitor:
                              for i, name in enumerate(HEALTH_NAMES)}
             w_ref = acc.fuel_ratio / n * self._w_sched_ref
             rec["fuel_flow_ref_kgh"] = w_ref
-            w_use = w_ref
+            q_mean = acc.fuel_air / n
+            rec["fuel_flow_kgh"], rec["fuel_air_kgh"] = acc.fuel / n, q_mean
             p = self.p
-            egt_ref = self._egt_schedule_ref(w_use) + float(mean[IDX["egt_offset"] - 5])
+            offset_ref = egt_offset_at_reference(float(mean[IDX["egt_offset"] - 5]), q_mean, w_ref)
+            rec["egt_offset_ref_k"] = offset_ref
+            egt_ref = self._egt_schedule_ref(w_ref) + offset_ref
             rec["egt_ref_k"] = egt_ref
             rec["egt_margin_k"] = float(self.lim["egt_running_limit_k"]) - egt_ref
             rec["oil_pressure_ref_kpa"] = p.p0 + p.p1 + p.p2 + float(mean[IDX["oil_offset"] - 5])
@@ -269,7 +297,7 @@ class TrendMonitor:
         else:
             for k in ("inlet_temp_k", "ambient_pressure_kpa", "theta", "pressure_altitude_km", "load_kw",
                       "bleed_pct", "egt_ref_k", "egt_margin_k", "oil_pressure_ref_kpa", "vibration_100_mm_s",
-                      "fuel_flow_ref_kgh"):
+                      "fuel_flow_ref_kgh", "fuel_flow_kgh", "fuel_air_kgh", "egt_offset_ref_k"):
                 rec[k] = None
             rec["health"] = {}
         self._write(rec)
