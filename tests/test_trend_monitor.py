@@ -71,8 +71,26 @@ def test_in_run_forecast_of_a_growing_fault(vib_log):
     assert f["time_to_limit_lo_s"] <= f["time_to_limit_s"] <= f["time_to_limit_hi_s"]
     # the limit is 5 mm/s at 100 %; the fault reaches it at about t = 50 + 90 * (5 - 2.07) / 3 = 138 s
     assert abs((f["t"] + f["time_to_limit_s"]) - 138.0) < 20.0
+    # the timeline's events are forecast records: the first, then a change of verdict or of > 20 %
     ev = mon.events()
-    assert ev and any("high_vibration" in e and "limit in" in e for e in ev)
+    assert ev and all(e.fault == "high_vibration" and e.status != "settling" for e in ev)
+    by_t = {f["t"]: f for f in fc}
+    for e in ev:
+        assert e.time_to_limit_s == by_t[e.t]["time_to_limit_s"] and e.magnitude == by_t[e.t]["magnitude"]
+    grow = [e for e in ev if e.status == "growing"]
+    assert grow and f"limit in {grow[0].time_to_limit_s:.0f} s" in grow[0].text()
+    for a, b in zip(grow, grow[1:]):
+        assert abs(b.time_to_limit_s - a.time_to_limit_s) > 0.2 * a.time_to_limit_s
+
+
+def test_replay_timeline_shows_the_forecast_events(vib_log, capsys):
+    path, mon = vib_log
+    capsys.readouterr()
+    assert main(["replay", str(path)]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "forecast high_vibration" in ln]
+    # the same frames through the same pipeline: the monitor's events, formatted, in time order
+    assert [ln.split(" s  ", 1)[1] for ln in lines] == [e.text() for e in mon.events()]
+    assert any("limit in" in ln for ln in lines)
 
 
 def test_sim_cycles_then_trend_add_and_show(tmp_path, capsys):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
 
@@ -16,16 +15,6 @@ from gateway.maintenance.history import DEFAULT_HISTORY, FaultHistory
 from gateway.maintenance.report import cycle_lines
 from gateway.trend.store import DEFAULT_STORE, TrendStore, check_unit, log_source_key
 from gateway.trend.unit_reference import load_history, remember_cycle
-
-
-def _forecast_lines(events: list[str]) -> list[tuple[float, str]]:
-    """The trend monitor's forecast lines ("t=12.3 s forecast ...") as (t, text) for the timeline."""
-    out = []
-    for line in events:
-        m = re.match(r"t=([-+0-9.eE]+) s (.*)", line)
-        if m:
-            out.append((float(m.group(1)), m.group(2)))
-    return out
 
 
 def _sha256(path: Path) -> str:
@@ -127,7 +116,8 @@ examples:
             for s in pipeline.maintenance.summaries:
                 print(json.dumps(dict(s, kind="cycle_summary")))
         else:
-            for line in timeline.lines(t0, _forecast_lines(pipeline.trend.events())):
+            forecasts = [(e.t, e.text()) for e in pipeline.trend.events()]
+            for line in timeline.lines(t0, forecasts):
                 print(line)
             for line in cycle_lines(pipeline.maintenance.summaries, t0):
                 print(line)

@@ -3,7 +3,7 @@
     mon = TrendMonitor(config, sink)          # registers /apu/trend and /apu/forecast on the sink
     pipe.observers.append(mon.on_step)        # after every diagnosis step
     mon.finish(t)                             # end of the log / run: the run record
-    mon.events()                              # forecast lines for a timeline
+    mon.events()                              # the forecasts a timeline shows (ForecastEvent)
 
 No I/O of its own (records go to the sink). Everything comes from the diagnosis step (the EKF's
 state and std) and the measurement vector's inputs; every number from gateway/data/trend.toml.
@@ -50,6 +50,7 @@ from statistics import NormalDist
 
 from gateway.estimation.model import HEALTH_NAMES, STATE_NAMES, ModelParams
 from gateway.trend import correction, schemas
+from gateway.trend.events import ForecastEvent, is_news
 
 T_STD = 288.15
 P_STD = 101.325
@@ -133,7 +134,7 @@ class TrendMonitor:
         sink.add_channel("/apu/forecast", schemas.forecast())
         self.records: list[dict] = []       # what was written to /apu/trend
         self.forecasts: list[dict] = []     # what was written to /apu/forecast (kept for events())
-        self._events: list[str] = []
+        self._events: list[ForecastEvent] = []
         self._reset_cycle()
         self._last_t: float | None = None
         self._prev_mode: float | None = None
@@ -245,8 +246,9 @@ class TrendMonitor:
                 self._emit_start(t, False)
             self._emit_run(t, "finish")
 
-    def events(self) -> list[str]:
-        """Human-readable forecast lines (first forecast of each fault, then on a change of >20 %)."""
+    def events(self) -> list[ForecastEvent]:
+        """The forecasts a timeline shows (the first of each fault, then on a change of verdict or of
+        more than 20 % in the time to limit), as records; ForecastEvent.text() formats one."""
         return list(self._events)
 
     # -- records ------------------------------------------------------------------------------------
@@ -333,7 +335,7 @@ class TrendMonitor:
         for f in faults:
             if f not in self._active:
                 base = self._baseline_sum / self._baseline_n if self._baseline_n else np.zeros(len(HEALTH_NAMES))
-                self._active[f] = {"since": t, "baseline": base.copy(), "last_text_ttl": None}
+                self._active[f] = {"since": t, "baseline": base.copy(), "last_event": None}
         if not faults or t < self._next_forecast or not self.fc.get("enabled", True):
             return
         self._next_forecast = t + float(self.fc["period_s"])
@@ -381,27 +383,13 @@ class TrendMonitor:
                 rec["status"] = "steady"
         self.forecasts.append(rec)
         self.sink.json("/apu/forecast", t, rec)
-        self._event_text(rec, act)
+        self._timeline_event(rec, act)
 
-    def _event_text(self, rec: dict, act: dict) -> None:
-        ttl = rec["time_to_limit_s"]
-        last = act["last_text_ttl"]
+    def _timeline_event(self, rec: dict, act: dict) -> None:
+        """Keep the forecast for the timeline when it is news (gateway.trend.events.is_news)."""
         if rec["status"] == "settling":
             return
-        if last is not None and (ttl is None) == (last == -1.0) and \
-                (ttl is None or abs(ttl - last) <= 0.2 * max(last, 1e-9)):
-            return
-        act["last_text_ttl"] = -1.0 if ttl is None else ttl
-        unit = {"egt_offset": "K", "oil_offset": "kPa", "vib_excess": "mm/s", "fuel_metering": ""}[rec["parameter"]]
-        head = (f"t={rec['t']:.1f} s forecast {rec['fault']}: {rec['parameter']} {rec['magnitude']:+.3g} {unit} "
-                f"from its pre-fault level")
-        if rec["status"] == "at_limit":
-            self._events.append(head + f", at its limit {rec['limit']:.3g} {unit}")
-        elif ttl is None:
-            self._events.append(head + f", not growing ({rec['growth_rate_per_s']:+.2g} +- "
-                                f"{rec['growth_rate_std']:.2g} {unit}/s)")
-        else:
-            hi = rec["time_to_limit_hi_s"]
-            self._events.append(head + f", growing {rec['growth_rate_per_s']:+.2g} +- {rec['growth_rate_std']:.2g} "
-                                f"{unit}/s: limit in {ttl:.0f} s ({rec['time_to_limit_lo_s']:.0f}-"
-                                f"{'open' if hi is None else f'{hi:.0f}'} s, {rec['level']:.0%})")
+        event = ForecastEvent.from_record(rec)
+        if is_news(event, act["last_event"]):
+            act["last_event"] = event
+            self._events.append(event)
