@@ -150,7 +150,7 @@ def _run_record(load_kw: float, magnitude: float, seed: int = 6, duration_s: flo
 def test_egt_margin_lost_to_a_turbine_fault_does_not_depend_on_the_load():
     """A worn turbine's loss of EGT margin (healthy minus degraded, same unit, same noise) measured in a
     cycle at 5 kW is the loss measured at the 45 kW reference, within 5 % (4 K of ~80 K): the EKF's
-    offset at the cycle's lower fuel-air term is scaled up to the reference's. Added unchanged (the
+    offset at the cycle's lower fuel flow is scaled up to the reference's. Added unchanged (the
     offset grows with the fuel burnt) it read the part-load cycle ~11 % healthier."""
     loss, worn = {}, {}
     for load in (45.0, 5.0):
@@ -160,6 +160,6 @@ def test_egt_margin_lost_to_a_turbine_fault_does_not_depend_on_the_load():
     assert loss[45.0] > 60.0
     assert abs(loss[5.0] / loss[45.0] - 1.0) < 0.05, loss
     rec = worn[5.0]
-    q, w_ref = rec["fuel_air_kgh"], rec["uncorrected"]["fuel_flow_ref_kgh"]
-    assert q < 0.9 * w_ref and math.isclose(q, rec["fuel_flow_kgh"], rel_tol=0.02)     # ISA, 100 % speed
-    assert math.isclose(rec["egt_offset_ref_k"], rec["health"]["egt_offset"]["value"] * w_ref / q)
+    w, w_ref = rec["fuel_flow_kgh"], rec["uncorrected"]["fuel_flow_ref_kgh"]
+    assert w < 0.9 * w_ref
+    assert math.isclose(rec["egt_offset_ref_k"], rec["health"]["egt_offset"]["value"] * w_ref / w)
