@@ -86,7 +86,9 @@ def degradation_series(d, overrides: dict | None = None, processes: int | None =
 
 
 def trend_values(runs, parameter: str):
-    return [r.get(parameter) if r.get(parameter) is not None else math.nan for r in runs]
+    """The unit's series as the store's forecast sees it (gateway.trend.series.values_of)."""
+    from gateway.trend.series import values_of
+    return values_of(runs, parameter)
 
 
 def forecasts_along(plan, runs, config: dict | None = None):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from gateway.cli import main
@@ -148,18 +149,20 @@ def _run_record(load_kw: float, magnitude: float, seed: int = 6, duration_s: flo
 
 
 def test_egt_margin_lost_to_a_turbine_fault_does_not_depend_on_the_load():
-    """A worn turbine's loss of EGT margin (healthy minus degraded, same unit, same noise) measured in a
-    cycle at 5 kW is the loss measured at the 45 kW reference, within 5 % (4 K of ~80 K): the EKF's
-    offset at the cycle's lower fuel flow is scaled up to the reference's. Added unchanged (the
-    offset grows with the fuel burnt) it read the part-load cycle ~11 % healthier."""
-    loss, worn = {}, {}
+    """A worn turbine's loss of EGT margin in the unit's series (its first 3 healthy cycles, then a worn
+    one; same unit, ISA) is the same whether the cycles ran at 5 kW or at the 45 kW reference, within
+    5 % (4 K of ~80 K): the offset's growth since the unit's first records, measured at the cycle's
+    lower fuel flow, is scaled to the reference's. The record's own margin (the offset added
+    unchanged; it grows with the fuel burnt) reads the part-load cycle ~11 % healthier."""
+    from gateway.trend.series import values_of
+    loss, raw = {}, {}
     for load in (45.0, 5.0):
-        healthy, worn[load] = _run_record(load, 0.0), _run_record(load, 120.0)
-        assert healthy["steady_s"] > 60.0 and abs(worn[load]["load_kw"] - load) < 0.5
-        loss[load] = healthy["egt_margin_k"] - worn[load]["egt_margin_k"]
+        recs = [_run_record(load, 0.0, seed) for seed in (6, 7, 8)] + [_run_record(load, 120.0)]
+        assert all(r["steady_s"] > 60.0 and abs(r["load_kw"] - load) < 0.5 for r in recs)
+        v = values_of(recs, "egt_margin_k")
+        loss[load] = float(np.mean(v[:3])) - v[3]
+        raw[load] = float(np.mean([r["egt_margin_k"] for r in recs[:3]])) - recs[3]["egt_margin_k"]
+        assert recs[3]["fuel_flow_kgh"] < (0.9 if load < 45.0 else 1.1) * recs[3]["uncorrected"]["fuel_flow_ref_kgh"]
     assert loss[45.0] > 60.0
     assert abs(loss[5.0] / loss[45.0] - 1.0) < 0.05, loss
-    rec = worn[5.0]
-    w, w_ref = rec["fuel_flow_kgh"], rec["uncorrected"]["fuel_flow_ref_kgh"]
-    assert w < 0.9 * w_ref
-    assert math.isclose(rec["egt_offset_ref_k"], rec["health"]["egt_offset"]["value"] * w_ref / w)
+    assert raw[5.0] / raw[45.0] < 0.92, raw             # the test can fail: unscaled, the loss reads low

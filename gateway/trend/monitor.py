@@ -21,12 +21,12 @@ Per-cycle record (kind "run", at shutdown or finish; kind "start" when the start
       W_s(L, B, delta, theta) = (f_d + f_b B/100) delta / sqrt(theta) + f_c + f_l L   (the type's fuel
                 schedule at 100 %, trend.toml)
       W_ref   = mean(W / W_s(actual conditions)) * W_s(L_ref, B_ref, 1, 1)
-      EGT_ref = e0 + et 288.15 + e1 W_ref + eb B_ref + el L_ref + mean(egt_offset) W_ref / mean(W)
+      EGT_ref = e0 + et 288.15 + e1 W_ref + eb B_ref + el L_ref + mean(egt_offset)
       margin  = egt_running_limit_k - EGT_ref
       P_100   = p0 + p1 + p2 + mean(oil_offset);  V_100 = v0 + v2 + mean(vib_excess)
 
-  (the EGT offset is measured at the cycle's fuel flow W; a turbine's unextracted heat grows with the
-  fuel burnt, so it is scaled to the reference's: egt_offset_at_reference), then each of these (and
+  (the EGT offset as measured at the cycle's own fuel flow mean(W), kept in the record as fuel_flow_kgh:
+  the unit's series refers the offset's growth to W_ref, gateway.trend.series), then each of these (and
   the start parameters) less the type's residual ambient and load dependence
   c . [T_in - 288.15, h_p, L - L_ref, B - B_ref] ([trend.correction], gateway.trend.correction; the
   schedule-only values are kept under "uncorrected"). The schedules and corrections of a type are fitted
@@ -66,22 +66,6 @@ FAULT_PARAMETER = {
     "high_vibration": ("vib_excess", "max"),
     "fuel_flow_anomaly": ("fuel_metering", "abs"),
 }
-
-
-def egt_offset_at_reference(offset_k: float, fuel_kgh: float, fuel_ref_kgh: float) -> float:
-    """The cycle's EGT offset referred to the reference point: dT_ref = dT * W_ref / W.
-
-    A turbine that extracts less work leaves a fraction of the fuel's heat in the exhaust: its EGT
-    excess grows with the fuel burnt, dT = k W. The EKF measures it at the cycle's own fuel flow W (a
-    short cycle's steady running is mostly below the reference load, and at altitude the same load
-    takes less fuel); added unchanged to the schedule at W_ref it read a part-load cycle as healthier
-    than the unit is at the reference (on apu36 by ~20 % of the turbine's loss). The offset of a unit
-    whose EGT runs off the type's schedule when healthy is scaled alike (see README, Trends).
-    W <= 0 (no fuel flow estimate): the offset unchanged.
-    """
-    if not (fuel_kgh > 0.0 and math.isfinite(fuel_kgh) and math.isfinite(fuel_ref_kgh)):
-        return offset_k
-    return offset_k * fuel_ref_kgh / fuel_kgh
 
 
 def _f(x) -> float | None:
@@ -286,9 +270,7 @@ class TrendMonitor:
             q_mean = acc.fuel_air / n
             rec["fuel_flow_kgh"], rec["fuel_air_kgh"] = acc.fuel / n, q_mean
             p = self.p
-            offset_ref = egt_offset_at_reference(float(mean[IDX["egt_offset"] - 5]), acc.fuel / n, w_ref)
-            rec["egt_offset_ref_k"] = offset_ref
-            egt_ref = self._egt_schedule_ref(w_ref) + offset_ref
+            egt_ref = self._egt_schedule_ref(w_ref) + float(mean[IDX["egt_offset"] - 5])
             rec["egt_ref_k"] = egt_ref
             rec["egt_margin_k"] = float(self.lim["egt_running_limit_k"]) - egt_ref
             rec["oil_pressure_ref_kpa"] = p.p0 + p.p1 + p.p2 + float(mean[IDX["oil_offset"] - 5])
@@ -297,7 +279,7 @@ class TrendMonitor:
         else:
             for k in ("inlet_temp_k", "ambient_pressure_kpa", "theta", "pressure_altitude_km", "load_kw",
                       "bleed_pct", "egt_ref_k", "egt_margin_k", "oil_pressure_ref_kpa", "vibration_100_mm_s",
-                      "fuel_flow_ref_kgh", "fuel_flow_kgh", "fuel_air_kgh", "egt_offset_ref_k"):
+                      "fuel_flow_ref_kgh", "fuel_flow_kgh", "fuel_air_kgh"):
                 rec[k] = None
             rec["health"] = {}
         self._write(rec)

@@ -47,10 +47,7 @@ def trend() -> dict[str, Any]:
             "fuel_flow_ref_kgh": _num("kg/h, corrected fuel flow W/(delta sqrt(theta)) at the reference load"),
             "fuel_flow_kgh": _num("kg/h, mean fuel flow over the cycle's steady running"),
             "fuel_air_kgh": _num("kg/h, mean of the EGT schedule's fuel-air term W theta / (Nr delta) over steady "
-                                 "running (W_ref at the reference point; kept for comparison)"),
-            "egt_offset_ref_k": _num("K, the EKF's EGT offset over steady running scaled to the reference point's "
-                                     "fuel flow (offset * W_ref / fuel_flow_kgh, W_ref: "
-                                     "uncorrected.fuel_flow_ref_kgh)"),
+                                 "running (W_ref at the reference point)"),
             "health": {"type": "object", "description": "health-parameter estimates over steady running",
                        "properties": {n: health_item for n in HEALTH_NAMES}},
             "alarms": {"type": "array", "items": {"type": "string"}},
