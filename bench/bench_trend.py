@@ -86,9 +86,7 @@ def degradation_series(d, overrides: dict | None = None, processes: int | None =
 
 
 def trend_values(runs, parameter: str):
-    """The unit's series as the store's forecast sees it (gateway.trend.series.values_of)."""
-    from gateway.trend.series import values_of
-    return values_of(runs, parameter)
+    return [r.get(parameter) if r.get(parameter) is not None else math.nan for r in runs]
 
 
 def forecasts_along(plan, runs, config: dict | None = None):

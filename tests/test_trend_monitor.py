@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 
 from gateway.cli import main
@@ -128,41 +127,3 @@ def test_trend_usage_errors(tmp_path):
                  str(tmp_path / "t.sqlite")]) == 2
     assert main(["sim", "--cycles", "3", "--degrade", "bearing", "-o", str(tmp_path)]) == 2      # no --rate
     assert main(["sim", "--cycles", "3", "--degrade", "bearing", "--rate", "1", "-o", str(tmp_path / "x.mcap")]) == 2
-
-
-def _run_record(load_kw: float, magnitude: float, seed: int = 6, duration_s: float = 150.0) -> dict:
-    """The run record of one ISA cycle at a steady generator load, with a turbine fault of magnitude
-    (K of EGT excess at full power; 0: healthy), of the same unit (mismatch 0)."""
-    from gateway.pipeline import CollectingSink
-    from sim.profiles import Profile
-    prof = Profile(duration_s=duration_s, inlet_temp_k=288.15, ambient_pressure_kpa=101.325,
-                   generator_steps=[(38.0, load_kw)], bleed_steps=[])
-    fault = dict(fault="egt_overtemp", onset_s=0.0, ramp_s=0.0, magnitude=magnitude) if magnitude else {}
-    sc = Scenario(duration_s=duration_s, seed=seed, mismatch=0.0, profile=prof, **fault)
-    sink = CollectingSink(keep_frames=False, topics={"/apu/trend"})
-    pipe = Pipeline(load_database(), load_config(), sink, listen_only=True)
-    for kind, obj in ScenarioRun(sc):
-        if kind == "frame":
-            pipe.on_frame(obj)
-    pipe.finish()
-    return [r for r in sink.records["/apu/trend"] if r["kind"] == "run"][-1]
-
-
-def test_egt_margin_lost_to_a_turbine_fault_does_not_depend_on_the_load():
-    """A worn turbine's loss of EGT margin in the unit's series (its first 3 healthy cycles, then a worn
-    one; same unit, ISA) is the same whether the cycles ran at 5 kW or at the 45 kW reference, within
-    5 % (4 K of ~80 K): the offset's growth since the unit's first records, measured at the cycle's
-    lower fuel flow, is scaled to the reference's. The record's own margin (the offset added
-    unchanged; it grows with the fuel burnt) reads the part-load cycle ~11 % healthier."""
-    from gateway.trend.series import values_of
-    loss, raw = {}, {}
-    for load in (45.0, 5.0):
-        recs = [_run_record(load, 0.0, seed) for seed in (6, 7, 8)] + [_run_record(load, 120.0)]
-        assert all(r["steady_s"] > 60.0 and abs(r["load_kw"] - load) < 0.5 for r in recs)
-        v = values_of(recs, "egt_margin_k")
-        loss[load] = float(np.mean(v[:3])) - v[3]
-        raw[load] = float(np.mean([r["egt_margin_k"] for r in recs[:3]])) - recs[3]["egt_margin_k"]
-        assert recs[3]["fuel_flow_kgh"] < (0.9 if load < 45.0 else 1.1) * recs[3]["uncorrected"]["fuel_flow_ref_kgh"]
-    assert loss[45.0] > 60.0
-    assert abs(loss[5.0] / loss[45.0] - 1.0) < 0.05, loss
-    assert raw[5.0] / raw[45.0] < 0.92, raw             # the test can fail: unscaled, the loss reads low

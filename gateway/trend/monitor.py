@@ -25,9 +25,7 @@ Per-cycle record (kind "run", at shutdown or finish; kind "start" when the start
       margin  = egt_running_limit_k - EGT_ref
       P_100   = p0 + p1 + p2 + mean(oil_offset);  V_100 = v0 + v2 + mean(vib_excess)
 
-  (the EGT offset as measured at the cycle's own fuel flow mean(W), kept in the record as fuel_flow_kgh:
-  the unit's series refers the offset's growth to W_ref, gateway.trend.series), then each of these (and
-  the start parameters) less the type's residual ambient and load dependence
+  then each of these (and the start parameters) less the type's residual ambient and load dependence
   c . [T_in - 288.15, h_p, L - L_ref, B - B_ref] ([trend.correction], gateway.trend.correction; the
   schedule-only values are kept under "uncorrected"). The schedules and corrections of a type are fitted
   from its healthy logs by gateway.trend.calibration.
@@ -86,11 +84,9 @@ class _RunAccumulator:
         self.var_sum = np.zeros(len(HEALTH_NAMES))
         self.tin = self.pamb = self.load = self.bleed = 0.0
         self.fuel_ratio = 0.0                              # sum of W / W_schedule
-        self.fuel = 0.0                                    # sum of W
-        self.fuel_air = 0.0                                # sum of q = W theta / (Nr delta)
         self.alarms: set[str] = set()
 
-    def add(self, dt, h, hstd, tin, pamb, fuel_ratio, load, bleed, fuel, fuel_air):
+    def add(self, dt, h, hstd, tin, pamb, fuel_ratio, load, bleed):
         self.n += 1
         self.dt_sum += dt
         self.h_sum += h
@@ -101,8 +97,6 @@ class _RunAccumulator:
         self.load += load
         self.bleed += bleed
         self.fuel_ratio += fuel_ratio
-        self.fuel += fuel
-        self.fuel_air += fuel_air
 
 
 class TrendMonitor:
@@ -210,8 +204,7 @@ class TrendMonitor:
             pamb = ul[U_PAMB] if uvl[U_PAMB] else P_STD
             theta, delta = tin / T_STD, pamb / P_STD
             ratio = xl[I_W] / max(self._fuel_schedule(load, bleed, delta, theta), 1e-6)
-            q = xl[I_W] * theta / (max(xl[I_N] / self.n_ref, self.p.nr_min) * delta)
-            self.acc.add(dt, h, sd[5:], tin, pamb, ratio, load, bleed, xl[I_W], q)
+            self.acc.add(dt, h, sd[5:], tin, pamb, ratio, load, bleed)
             if self.samples is not None:
                 self.samples.append((xl[I_W], load, bleed, tin, pamb))
             if not step.alarms and step.posterior[0] > 0.5:
@@ -267,10 +260,9 @@ class TrendMonitor:
                              for i, name in enumerate(HEALTH_NAMES)}
             w_ref = acc.fuel_ratio / n * self._w_sched_ref
             rec["fuel_flow_ref_kgh"] = w_ref
-            q_mean = acc.fuel_air / n
-            rec["fuel_flow_kgh"], rec["fuel_air_kgh"] = acc.fuel / n, q_mean
+            w_use = w_ref
             p = self.p
-            egt_ref = self._egt_schedule_ref(w_ref) + float(mean[IDX["egt_offset"] - 5])
+            egt_ref = self._egt_schedule_ref(w_use) + float(mean[IDX["egt_offset"] - 5])
             rec["egt_ref_k"] = egt_ref
             rec["egt_margin_k"] = float(self.lim["egt_running_limit_k"]) - egt_ref
             rec["oil_pressure_ref_kpa"] = p.p0 + p.p1 + p.p2 + float(mean[IDX["oil_offset"] - 5])
@@ -279,7 +271,7 @@ class TrendMonitor:
         else:
             for k in ("inlet_temp_k", "ambient_pressure_kpa", "theta", "pressure_altitude_km", "load_kw",
                       "bleed_pct", "egt_ref_k", "egt_margin_k", "oil_pressure_ref_kpa", "vibration_100_mm_s",
-                      "fuel_flow_ref_kgh", "fuel_flow_kgh", "fuel_air_kgh"):
+                      "fuel_flow_ref_kgh"):
                 rec[k] = None
             rec["health"] = {}
         self._write(rec)

@@ -45,9 +45,6 @@ def trend() -> dict[str, Any]:
             "oil_pressure_ref_kpa": _num("kPa, oil pressure at 100 % speed"),
             "vibration_100_mm_s": _num("mm/s, vibration at 100 % speed"),
             "fuel_flow_ref_kgh": _num("kg/h, corrected fuel flow W/(delta sqrt(theta)) at the reference load"),
-            "fuel_flow_kgh": _num("kg/h, mean fuel flow over the cycle's steady running"),
-            "fuel_air_kgh": _num("kg/h, mean of the EGT schedule's fuel-air term W theta / (Nr delta) over steady "
-                                 "running (W_ref at the reference point)"),
             "health": {"type": "object", "description": "health-parameter estimates over steady running",
                        "properties": {n: health_item for n in HEALTH_NAMES}},
             "alarms": {"type": "array", "items": {"type": "string"}},

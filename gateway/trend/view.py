@@ -6,10 +6,8 @@ so that the two carry the same numbers.
     json.dumps(view)            # --json
     "\\n".join(table_lines(view))
 
-Each cycle: its record and "trended", the values the forecasts fit (gateway.trend.series.values_of:
-the record's, the EGT margin with its offset's growth referred to the reference fuel flow); the
-table prints those. A forecast record (forecast_record): parameter, label, unit, direction, limit,
-status, the newest trended value ("latest") and the fitted trend's value at the newest cycle ("value"), "cycles_left"
+A forecast record (forecast_record): parameter, label, unit, direction, limit, status, the newest
+record's value ("latest") and the fitted trend's value at the newest cycle ("value"), "cycles_left"
 (median cycles from the newest cycle to the limit), "interval" [early, late] (late null: beyond the
 horizon) at "level", slope per cycle and its t, the number of records, the method (trend model,
 forgetting, significance, horizon), and the text the table prints.
@@ -24,7 +22,7 @@ from pathlib import Path
 from gateway.errors import UsageError
 from gateway.trend.cycles import CycleKey
 from gateway.trend.forecast import CyclesToLimit
-from gateway.trend.series import PARAMETERS, forecast_unit, values_of
+from gateway.trend.series import PARAMETERS, forecast_unit
 
 # The limits a type file must hold for the forecast (trend.limits keys).
 LIMIT_KEYS = ("egt_running_limit_k", "egt_start_limit_k", "start_time_limit_s", "oil_pressure_min_kpa",
@@ -89,14 +87,12 @@ def forecast_record(c: CyclesToLimit, config: dict, latest: float | None) -> dic
 def trend_view(unit: str, keyed: list[tuple[dict, str, CycleKey | None]], config: dict, store: str = "") -> dict:
     """The unit's cycles (cycle number = position in cycle order) and every parameter's forecast."""
     runs = [r for r, _, _ in keyed]
-    series = {key: values_of(runs, key) for key in PARAMETERS}      # what the forecasts fit
     cycles = [{"cycle": i, "key": None if k is None else k.value, "key_basis": None if k is None else k.basis,
-               "source": src, "record": r, "trended": {key: _num(v[i]) for key, v in series.items()}}
-              for i, (r, src, k) in enumerate(keyed)]
+               "source": src, "record": r} for i, (r, src, k) in enumerate(keyed)]
     fcs = forecast_unit(config, runs)
     forecasts = {}
     for key, c in fcs.items():
-        latest = next((_num(v) for v in reversed(series[key]) if _num(v) is not None), None)
+        latest = next((_num(r.get(key)) for r in reversed(runs) if _num(r.get(key)) is not None), None)
         forecasts[key] = forecast_record(c, config, latest)
     return {"unit": unit, "store": str(store), "n_cycles": len(runs), "cycles": cycles, "forecasts": forecasts}
 
@@ -114,7 +110,7 @@ def table_lines(view: dict) -> list[str]:
     rows = []
     for c in view["cycles"]:
         r = c["record"]
-        rows.append([str(c["cycle"]), fmt(r.get("t"), 0)] + [fmt(c["trended"][k]) for k in cols]
+        rows.append([str(c["cycle"]), fmt(r.get("t"), 0)] + [fmt(r.get(k)) for k in cols]
                     + [",".join(r.get("alarms") or []) or "-"])
     widths = [max(len(h), *(len(r[j]) for r in rows)) for j, h in enumerate(head)]
     out.append("  ".join(h.ljust(w) for h, w in zip(head, widths)).rstrip())
