@@ -38,7 +38,7 @@ def test_json_has_every_named_field_and_the_files_exist(runs):
         assert sum(r["confusion"].values()) == CYCLES
         for p in ("rotor_speed", "egt", "oil_pressure"):
             assert set(r["rmse"][p]) >= {"raw", "ekf", "reduction_pct"}
-        assert set(r["detection_delay_s"]) >= {"median", "p95"}
+        assert set(r["detection_delay_s"]) >= {"median", "p95"} and set(r["code_delay_s"]) >= {"median", "p95"}
         assert set(r["baselines"]) == {"threshold", "literal_bayes", "cusum", "nis_chi2"}
         for b in r["baselines"].values():
             assert sum(b["confusion"].values()) == CYCLES
@@ -51,7 +51,8 @@ def test_json_has_every_named_field_and_the_files_exist(runs):
         phases = r["by_onset_phase"]
         assert sum(v["cycles"] for v in phases.values()) == FAULTY
         for v in phases.values():
-            assert set(v) == {"cycles", "sensitivity", "isolation_accuracy", "detection_delay_s_median"}
+            assert set(v) == {"cycles", "sensitivity", "isolation_accuracy", "detection_delay_s_median",
+                              "code_delay_s_median"}
         assert {c["phase"] for c in r["cycles"] if c["fault"] != "healthy"} <= {"poweron", "start", "run", "cooldown"}
         assert r["history"]["cycles"] == 4 and r["history"]["kept"] + r["history"]["false_alarm_cycles"] == 4
         assert "Detection by onset phase" in (d / "report.md").read_text()

@@ -410,7 +410,8 @@ def aggregate(results: list[dict], proto, cfg, wall: float) -> dict:
                    "samples": cnt, "cycles": len(healthy)}
     main = per.pop("method")
     keys = ("accuracy", "sensitivity", "specificity", "ppv", "npv", "auc", "isolation_accuracy", "confusion",
-            "detection_delay_s", "false_alarms_per_hour", "roc_paper_range", "isolation_confusion", "roc")
+            "detection_delay_s", "code_delay_s", "false_alarms_per_hour", "roc_paper_range", "isolation_confusion",
+            "roc")
     report = {k: main[k] for k in keys}
     report["rmse"] = rmse
     phases = list(getattr(proto, "phases", ())) or sorted({r["spec"].get("phase") for r in results} - {None})
