@@ -357,7 +357,8 @@ class AbsoluteTest:
     def __init__(self, ref: TypeReference, likelihood: AbsoluteLikelihood, history: UnitHistory | None = None,
                  weight: float = 1.0, converged_after_s: float = 5.0):
         """converged_after_s: the time from the first measurement the filter's health estimates take to
-        converge ([signature] warmup_s); the unit's start offset is learned and applied only after it."""
+        converge ([signature] warmup_s); the start is tested, and the unit's start offset learned, only after
+        it (measured from the start's beginning)."""
         self.converged_after_s = float(converged_after_s)
         self.ref = ref
         self.lik = likelihood
@@ -393,7 +394,10 @@ class AbsoluteTest:
             regime = "steady"
             raw = theta - self.ref.steady(phi)
             expected, sigma2 = self.delta_unit, self._steady_sigma(phi)
-        elif mode in START_MODES and start_c >= 0.0 and self.ref.calibrated and not self.ref.late(start_c, u[8]):
+        elif mode in START_MODES and start_c >= 0.0 and u[8] >= self.converged_after_s and self.ref.calibrated \
+                and not self.ref.late(start_c, u[8]):
+            # (not before the filter has converged: its first estimates are its initial state and one
+            # sample's noise, which the spread between smoothed healthy starts does not describe)
             amb = ((u[6] - T_STD) / 10.0, (u[7] - P_STD) / 10.0)
             got = self.ref.start(start_c, amb)           # (u[8]: the time since the start began)
             if got is not None:
@@ -401,11 +405,10 @@ class AbsoluteTest:
                 mean, spread = got
                 raw = theta - mean
                 expected, sigma2 = np.zeros(N_SIG), spread ** 2      # the spread between starts, smoothed
-                if u[8] >= self.converged_after_s:               # the unit's own start, where it shows
-                    k = min(int(start_c / self.ref.start_bin), len(self.start_offset) - 1)
-                    self._start_sum[k] += theta
-                    self._start_n[k] += 1
-                    expected = self.start_offset[k]
+                k = min(int(start_c / self.ref.start_bin), len(self.start_offset) - 1)
+                self._start_sum[k] += theta                      # the unit's own start, where it shows
+                self._start_n[k] += 1
+                expected = self.start_offset[k]
         if regime == "none":
             return self.loglik                          # held: no reference applies here
         x = raw - expected
