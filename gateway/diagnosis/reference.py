@@ -394,10 +394,7 @@ class AbsoluteTest:
             regime = "steady"
             raw = theta - self.ref.steady(phi)
             expected, sigma2 = self.delta_unit, self._steady_sigma(phi)
-        elif mode in START_MODES and start_c >= 0.0 and u[8] >= self.converged_after_s and self.ref.calibrated \
-                and not self.ref.late(start_c, u[8]):
-            # (not before the filter has converged: its first estimates are its initial state and one
-            # sample's noise, which the spread between smoothed healthy starts does not describe)
+        elif mode in START_MODES and start_c >= 0.0 and self.ref.calibrated and not self.ref.late(start_c, u[8]):
             amb = ((u[6] - T_STD) / 10.0, (u[7] - P_STD) / 10.0)
             got = self.ref.start(start_c, amb)           # (u[8]: the time since the start began)
             if got is not None:
@@ -405,10 +402,11 @@ class AbsoluteTest:
                 mean, spread = got
                 raw = theta - mean
                 expected, sigma2 = np.zeros(N_SIG), spread ** 2      # the spread between starts, smoothed
-                k = min(int(start_c / self.ref.start_bin), len(self.start_offset) - 1)
-                self._start_sum[k] += theta                      # the unit's own start, where it shows
-                self._start_n[k] += 1
-                expected = self.start_offset[k]
+                if u[8] >= self.converged_after_s:               # the unit's own start, where it shows
+                    k = min(int(start_c / self.ref.start_bin), len(self.start_offset) - 1)
+                    self._start_sum[k] += theta
+                    self._start_n[k] += 1
+                    expected = self.start_offset[k]
         if regime == "none":
             return self.loglik                          # held: no reference applies here
         x = raw - expected
@@ -418,6 +416,10 @@ class AbsoluteTest:
             g = 1.0 - math.exp(-t_dt / self.ref.ema_s) if t_dt > 0.0 else 0.0
             self.dev = self.dev + (x - self.dev) * g
         self.regime = regime
+        if regime == "start" and u[8] < self.converged_after_s:
+            # smoothed from the start's first sample, as the calibration's starts were, but no evidence
+            # yet: the filter's first estimates are its initial state and one sample's noise
+            return self.loglik
         lam = self.mask / np.maximum(sigma2, 1e-12)
         ll = self.lik.loglik(self.dev, lam, regime == "start")
         self.loglik = self.weight * (ll - ll.max())
