@@ -93,7 +93,7 @@ def test_every_default_key_with_a_range_is_checked(tmp_path, capsys, no_bus):
             default = keys[name]
             lo, hi = rng
             bad = hi * 2 + 1 if hi > 0 else hi + 1
-            value = [bad] * len(default) if isinstance(default, list) else (int(bad) if isinstance(default, int) and not isinstance(default, bool) else float(bad))
+            value = [bad] * max(len(default), 1) if isinstance(default, list) else (int(bad) if isinstance(default, int) and not isinstance(default, bool) else float(bad))
             cfg = tmp_path / f"{table}_{name}.toml"
             text = repr(value).replace("'", '"') if not isinstance(value, list) else "[" + ", ".join(repr(v) for v in value) + "]"
             cfg.write_text(f"[{table}]\n{name} = {text}\n")
